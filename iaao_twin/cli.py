@@ -1,0 +1,70 @@
+"""The `iaao-twin` command: one sub-command per stage.
+
+Each sub-command lives in a module with `HELP` (one line), `add_arguments(parser)` and `run(args) -> int`.
+Modules import their heavy dependencies inside `run`, so `--help` stays fast. A UserError prints one line
+`error: ...` and exits 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from . import __version__
+from .errors import UserError
+
+COMMANDS = {
+    "capture": "sim_capture.cli_capture",
+    "reconstruct": "iaao_twin.cli_reconstruct",
+    "export": "exporters.cli_export",
+    "verify": "exporters.cli_verify",
+    "evaluate": "iaao_twin.cli_evaluate",
+    "bench": "iaao_twin.cli_bench",
+    "demo": "iaao_twin.cli_demo",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="iaao-twin",
+        description="Digital twins of articulated objects from two-state multi-view RGB-D: capture in SAPIEN, "
+                    "reconstruct parts and joints, export URDF/MJCF, verify in MuJoCo, evaluate.",
+    )
+    parser.add_argument("--version", action="version", version=f"iaao-twin {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    for name, modname in COMMANDS.items():
+        try:
+            mod = importlib.import_module(modname)
+        except ModuleNotFoundError as e:
+            if e.name != modname:
+                raise
+            continue
+        p = sub.add_parser(name, help=mod.HELP, description=mod.HELP,
+                           formatter_class=argparse.ArgumentDefaultsHelpFormatter
+                           if getattr(mod, "DEFAULTS_IN_HELP", False) else argparse.HelpFormatter)
+        mod.add_arguments(p)
+        p.set_defaults(_run=mod.run)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "_run", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args._run(args) or 0)
+    except UserError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
