@@ -1,0 +1,267 @@
+"""Stage 1: explicit 3D Gaussians per state from RGB-D back-projection.
+
+Every object pixel of every view is lifted to a world point (with its colour, an image-space normal and
+its pixel footprint), then all views are fused on a voxel grid: one Gaussian per occupied voxel, with the
+mean position, colour and normal of the pixels that fell into it. The Gaussian's tangential scale is the
+pixel footprint (depth / focal length, the size one pixel covers on the surface), its normal scale a tenth
+of that, its rotation turns local z onto the normal. Saved as a standard 3DGS PLY.
+
+The pre-fusion per-pixel samples (subsampled) are kept too, since mask clustering needs to know which view
+and pixel each point came from.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .cameras import backproject
+from .capture_format import CaptureState
+from .errors import UserError
+
+SH_C0 = 0.28209479177387814  # zeroth spherical-harmonic constant (3DGS stores colour as (rgb-0.5)/C0)
+
+
+@dataclass
+class PixelSamples:
+    """Back-projected object pixels of one state (before fusion).
+
+    points (n, 3) world, colors (n, 3) float in [0, 1], normals (n, 3) unit, pointing at the camera,
+    footprint (n,) metres per pixel at that depth, view (n,) int view index, pixel (n,) int flattened pixel.
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    normals: np.ndarray
+    footprint: np.ndarray
+    view: np.ndarray
+    pixel: np.ndarray
+
+    def subset(self, idx: np.ndarray) -> "PixelSamples":
+        return PixelSamples(*(getattr(self, k)[idx] for k in
+                              ("points", "colors", "normals", "footprint", "view", "pixel")))
+
+
+@dataclass
+class Gaussians:
+    """Fused explicit Gaussians of one state.
+
+    points (n, 3), colors (n, 3) in [0, 1], normals (n, 3) unit, scales (n, 3) metres (tangent, tangent,
+    normal), opacity (n,) in (0, 1), rotations (n, 4) quaternions w x y z (local z -> normal),
+    n_obs (n,) number of pixels fused into each Gaussian.
+    """
+
+    points: np.ndarray
+    colors: np.ndarray
+    normals: np.ndarray
+    scales: np.ndarray
+    opacity: np.ndarray
+    rotations: np.ndarray
+    n_obs: np.ndarray
+
+    @property
+    def n(self) -> int:
+        return len(self.points)
+
+
+def image_normals(depth_m: np.ndarray, K_cv: np.ndarray) -> np.ndarray:
+    """(H, W, 3) unit normals in the OpenCV camera frame from a depth image, facing the camera.
+
+    Central differences of the back-projected points; invalid where a neighbour has no depth (zeros).
+    """
+    H, W = depth_m.shape
+    u = (np.arange(W) + 0.5 - K_cv[0, 2]) / K_cv[0, 0]
+    v = (np.arange(H) + 0.5 - K_cv[1, 2]) / K_cv[1, 1]
+    P = np.stack([u[None, :] * depth_m, v[:, None] * depth_m, depth_m], axis=-1)
+    dx = np.zeros_like(P)
+    dy = np.zeros_like(P)
+    dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
+    dy[1:-1] = P[2:] - P[:-2]
+    n = np.cross(dy, dx)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.where(norm > 0, n / np.maximum(norm, 1e-12), 0.0)
+    flip = np.sum(n * P, axis=-1) > 0  # the normal must point back towards the camera (at the origin)
+    n[flip] *= -1
+    return n
+
+
+def _edge_pixels(depth_m: np.ndarray, rel: float) -> np.ndarray:
+    """(H, W) bool: pixels whose depth jumps by more than rel * depth to a 4-neighbour (or to no depth)."""
+    d = depth_m
+    bad = np.zeros(d.shape, dtype=bool)
+    for axis in (0, 1):
+        diff = np.abs(np.diff(d, axis=axis))
+        jump = diff > rel * np.maximum(d.take(range(1, d.shape[axis]), axis=axis),
+                                       d.take(range(0, d.shape[axis] - 1), axis=axis))
+        if axis == 0:
+            bad[1:] |= jump
+            bad[:-1] |= jump
+        else:
+            bad[:, 1:] |= jump
+            bad[:, :-1] |= jump
+    return bad
+
+
+@dataclass
+class StateImages:
+    """All views of one state in memory: depth_m (V, H, W) float32 (0 = none), mask (V, H, W) bool or
+    None, rgb (V, H, W, 3) uint8, K_cv (3, 3), T_world_cam_gl (V, 4, 4)."""
+
+    depth_m: np.ndarray
+    mask: np.ndarray | None
+    rgb: np.ndarray
+    K_cv: np.ndarray
+    T_world_cam_gl: np.ndarray
+
+
+def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: float = 0.1,
+                      progress=None) -> tuple[PixelSamples, StateImages]:
+    """Lift every object pixel of every view of `state` to world samples; also returns the images.
+
+    Object pixels come from the mask when the capture has one, else from valid depth. Pixels at depth
+    discontinuities (relative jump > edge_rel) and grazing pixels (|cos| of the view angle < min_cos) are
+    dropped: their depth is the least reliable on a real sensor.
+    """
+    V = len(state.frames)
+    depths = np.zeros((V, state.h, state.w), dtype=np.float32)
+    rgbs = np.zeros((V, state.h, state.w, 3), dtype=np.uint8)
+    masks = None if state.frames[0].mask_path is None else np.zeros((V, state.h, state.w), dtype=bool)
+    K = state.K_cv
+    fx = float(K[0, 0])
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "colors", "normals", "footprint", "view",
+                                                         "pixel")}
+    views = range(len(state.frames))
+    for i in (progress(views) if progress else views):
+        depth = state.load_depth_m(i)
+        mask = state.load_mask(i)
+        rgb_img = state.load_rgb(i)
+        depths[i], rgbs[i] = depth, rgb_img
+        if masks is not None and mask is not None:
+            masks[i] = mask
+        valid = (depth > 0) & np.isfinite(depth)
+        if mask is not None:
+            valid &= mask
+        normals_cv = image_normals(depth, K)
+        valid &= ~_edge_pixels(depth, edge_rel)
+        # cos of the angle between the normal and the viewing ray
+        H, W = depth.shape
+        uu = (np.arange(W) + 0.5 - K[0, 2]) / K[0, 0]
+        vv = (np.arange(H) + 0.5 - K[1, 2]) / K[1, 1]
+        ray = np.stack(np.broadcast_arrays(uu[None, :], vv[:, None], np.ones((H, W))), axis=-1)
+        ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+        cos = -np.sum(ray * normals_cv, axis=-1)
+        valid &= cos > min_cos
+        T = state.frames[i].T_world_cam_gl
+        pts, idx = backproject(depth, K, T, valid)
+        if len(idx) == 0:
+            continue
+        n_cv = normals_cv.reshape(-1, 3)[idx]
+        n_gl = n_cv * np.array([1.0, -1.0, -1.0])
+        rgb = rgb_img.reshape(-1, 3)[idx].astype(np.float32) / 255.0
+        out["points"].append(pts.astype(np.float32))
+        out["colors"].append(rgb)
+        out["normals"].append((n_gl @ T[:3, :3].T).astype(np.float32))
+        out["footprint"].append((depth.reshape(-1)[idx] / fx).astype(np.float32))
+        out["view"].append(np.full(len(idx), i, dtype=np.int32))
+        out["pixel"].append(idx.astype(np.int64))
+    if not out["points"]:
+        raise UserError(f"state {state.name}: no object pixel has valid depth in any view; "
+                        "check the depth PNGs (millimetres, 0 = no measurement) and the masks")
+    images = StateImages(depths, masks, rgbs, K, np.stack([f.T_world_cam_gl for f in state.frames]))
+    return PixelSamples(**{k: np.concatenate(v) for k, v in out.items()}), images
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
+    """Group (n, 3) points by voxel. Returns (inverse (n,) group index per point, first (k,) one member)."""
+    q = np.floor(points / voxel).astype(np.int64)
+    q -= q.min(axis=0)
+    dims = q.max(axis=0) + 1
+    key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
+    return inverse, first
+
+
+def fuse(samples: PixelSamples, voxel: float, min_obs: int = 1) -> Gaussians:
+    """Fuse pixel samples on a voxel grid of edge `voxel` metres into one Gaussian per voxel.
+
+    Voxels seen by fewer than `min_obs` pixels are dropped (isolated noise).
+    """
+    if voxel <= 0:
+        raise ValueError("voxel must be positive")
+    inv, _ = voxel_keys(samples.points.astype(np.float64), voxel)
+    k = int(inv.max()) + 1
+    cnt = np.bincount(inv, minlength=k).astype(np.float64)
+
+    def mean(a: np.ndarray) -> np.ndarray:
+        return np.stack([np.bincount(inv, a[:, j], minlength=k) for j in range(a.shape[1])], 1) / cnt[:, None]
+
+    pts = mean(samples.points.astype(np.float64))
+    col = np.clip(mean(samples.colors.astype(np.float64)), 0, 1)
+    nrm = mean(samples.normals.astype(np.float64))
+    nn = np.linalg.norm(nrm, axis=1, keepdims=True)
+    nrm = np.where(nn > 1e-9, nrm / np.maximum(nn, 1e-12), np.array([0.0, 0.0, 1.0]))
+    fp = np.bincount(inv, samples.footprint.astype(np.float64), minlength=k) / cnt
+    keep = cnt >= min_obs
+    tangent = np.maximum(fp, voxel * 0.5)[keep]
+    scales = np.stack([tangent, tangent, tangent * 0.1], axis=1)
+    opacity = 1.0 - np.exp(-cnt[keep])  # more observations, more certain surface
+    return Gaussians(points=pts[keep], colors=col[keep], normals=nrm[keep], scales=scales,
+                     opacity=np.clip(opacity, 0.05, 0.99), rotations=quat_z_to(nrm[keep]),
+                     n_obs=cnt[keep].astype(np.int32))
+
+
+def quat_z_to(normals: np.ndarray) -> np.ndarray:
+    """(n, 4) unit quaternions (w, x, y, z) of the shortest rotation taking +z to each (n, 3) unit normal."""
+    z = np.array([0.0, 0.0, 1.0])
+    c = normals @ z
+    axis = np.cross(np.broadcast_to(z, normals.shape), normals)
+    q = np.concatenate([(1.0 + c)[:, None], axis], axis=1)
+    opposite = c < -1 + 1e-9  # normal = -z: rotate 180 degrees about x
+    q[opposite] = [0.0, 1.0, 0.0, 0.0]
+    return q / np.linalg.norm(q, axis=1, keepdims=True)
+
+
+def auto_voxel(samples: PixelSamples, points_per_state: int = 150_000) -> float:
+    """A voxel size from the data: at least the median pixel footprint, and coarse enough that the
+    object's surface yields about `points_per_state` Gaussians."""
+    lo, hi = np.percentile(samples.points, [1, 99], axis=0)
+    ext = np.sort(hi - lo)[::-1]
+    area = 2 * (ext[0] * ext[1] + ext[1] * ext[2] + ext[0] * ext[2])  # box surface as a proxy
+    v_budget = float(np.sqrt(area / points_per_state))
+    return max(float(np.median(samples.footprint)), v_budget)
+
+
+def save_ply(path: Path, g: Gaussians) -> None:
+    """Write a standard 3DGS PLY (binary little-endian): x y z nx ny nz f_dc_0..2 opacity scale_0..2
+    rot_0..3 (opacity as a logit, scales as logs, as 3DGS viewers expect)."""
+    names = (["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
+             + [f"scale_{i}" for i in range(3)] + [f"rot_{i}" for i in range(4)])
+    op = np.clip(g.opacity, 1e-6, 1 - 1e-6)
+    data = np.concatenate([g.points, g.normals, (g.colors - 0.5) / SH_C0,
+                           np.log(op / (1 - op))[:, None], np.log(g.scales), g.rotations], axis=1)
+    rec = np.ascontiguousarray(data.astype("<f4"))
+    header = "ply\nformat binary_little_endian 1.0\n" + f"element vertex {g.n}\n"
+    header += "".join(f"property float {n}\n" for n in names) + "end_header\n"
+    with open(path, "wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(rec.tobytes())
+
+
+def load_ply(path: Path) -> Gaussians:
+    """Read a PLY written by save_ply (round trip)."""
+    raw = Path(path).read_bytes()
+    end = raw.index(b"end_header\n") + len(b"end_header\n")
+    header = raw[:end].decode("ascii").splitlines()
+    n = int(next(line.split()[2] for line in header if line.startswith("element vertex")))
+    names = [line.split()[2] for line in header if line.startswith("property")]
+    a = np.frombuffer(raw[end:], dtype="<f4", count=n * len(names)).reshape(n, len(names)).astype(np.float64)
+    col = {nm: a[:, i] for i, nm in enumerate(names)}
+    pts = np.stack([col["x"], col["y"], col["z"]], 1)
+    op = 1 / (1 + np.exp(-col["opacity"]))
+    return Gaussians(points=pts, normals=np.stack([col["nx"], col["ny"], col["nz"]], 1),
+                     colors=np.stack([col[f"f_dc_{i}"] for i in range(3)], 1) * SH_C0 + 0.5,
+                     opacity=op, scales=np.exp(np.stack([col[f"scale_{i}"] for i in range(3)], 1)),
+                     rotations=np.stack([col[f"rot_{i}"] for i in range(4)], 1),
+                     n_obs=np.ones(n, dtype=np.int32))

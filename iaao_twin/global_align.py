@@ -1,0 +1,179 @@
+"""Stage 5: global alignment of the end state onto the start state, locked on the base.
+
+The whole object may have moved between the states (`capture --misalign`), and a moving part may be as
+large as the body (a laptop lid), so "the transform that aligns most points" can pick the wrong rigid
+group. The base is chosen on a principle instead: with gravity (world z up, the object standing on the
+ground) the base is the rigid group that carries the support, i.e. the lowest slab of the object. Motion
+hypotheses come from a yaw grid (support-slab centroids give the translation) and from FPFH + RANSAC; each
+is refined with point-to-plane ICP and scored first by how well it aligns the support slabs of the two
+states, then by the fraction of all points it explains. Without the gravity prior the score is the
+fraction of points explained (the largest rigid group is the base).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass
+class AlignResult:
+    """T_start_from_end (4, 4): end-state world -> start-state world. Fractions are of points within
+    2 voxels after alignment; support_fraction is that of the support slab (nan without gravity)."""
+
+    T_start_from_end: np.ndarray
+    inlier_fraction: float
+    support_fraction: float
+    rmse: float
+    n_hypotheses: int
+
+
+def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
+    """open3d PointCloud from (n, 3) points and optional (n, 3) normals."""
+    import open3d as o3d
+
+    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, dtype=np.float64)))
+    if normals is not None:
+        pc.normals = o3d.utility.Vector3dVector(np.asarray(normals, dtype=np.float64))
+    return pc
+
+
+def icp(src_pts, src_nrm, dst_pts, dst_nrm, init: np.ndarray, max_dist: float, iters: int = 30,
+        robust: bool = True) -> np.ndarray:
+    """Point-to-plane ICP (Tukey kernel) of (n, 3) src onto (m, 3) dst from `init`; returns (4, 4)."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=max_dist) if robust else reg.L2Loss())
+    r = reg.registration_icp(to_o3d(src_pts, src_nrm), to_o3d(dst_pts, dst_nrm), max_dist, init, est,
+                             reg.ICPConvergenceCriteria(max_iteration=iters, relative_fitness=1e-7,
+                                                        relative_rmse=1e-7))
+    return np.asarray(r.transformation)
+
+
+def fpfh_features(points: np.ndarray, normals: np.ndarray, voxel: float) -> np.ndarray:
+    """(n, 33) FPFH descriptors of (n, 3) points with normals, radius 5 voxels."""
+    import open3d as o3d
+
+    f = o3d.pipelines.registration.compute_fpfh_feature(
+        to_o3d(points, normals), o3d.geometry.KDTreeSearchParamHybrid(radius=5 * voxel, max_nn=100))
+    return np.asarray(f.data).T
+
+
+def fpfh_ransac(src_pts, src_nrm, dst_pts, dst_nrm, voxel: float, seed: int = 0,
+                src_feat=None, dst_feat=None) -> np.ndarray:
+    """Coarse (4, 4) src -> dst from FPFH matches and RANSAC (open3d), deterministic for a seed."""
+    import open3d as o3d
+
+    reg = o3d.pipelines.registration
+    o3d.utility.random.seed(seed)
+    fs, fd = reg.Feature(), reg.Feature()
+    fs.data = (fpfh_features(src_pts, src_nrm, voxel) if src_feat is None else src_feat).T
+    fd.data = (fpfh_features(dst_pts, dst_nrm, voxel) if dst_feat is None else dst_feat).T
+    d = 2.0 * voxel
+    r = reg.registration_ransac_based_on_feature_matching(
+        to_o3d(src_pts, src_nrm), to_o3d(dst_pts, dst_nrm), fs, fd, True, d,
+        reg.TransformationEstimationPointToPoint(False), 3,
+        [reg.CorrespondenceCheckerBasedOnEdgeLength(0.9), reg.CorrespondenceCheckerBasedOnDistance(d)],
+        reg.RANSACConvergenceCriteria(20000, 0.999))
+    return np.asarray(r.transformation)
+
+
+def rot_z(theta: float) -> np.ndarray:
+    c, s = np.cos(theta), np.sin(theta)
+    T = np.eye(4)
+    T[:2, :2] = [[c, -s], [s, c]]
+    return T
+
+
+def support_mask(points: np.ndarray, rel: float = 0.025) -> np.ndarray:
+    """(n,) bool: the lowest slab of the object (z below min + rel * height), where it meets the ground."""
+    z = points[:, 2]
+    lo, hi = np.percentile(z, [0.5, 99.5])
+    return z < lo + rel * max(hi - lo, 1e-9)
+
+
+def inlier_fraction(src: np.ndarray, T: np.ndarray, tree: cKDTree, tau: float) -> float:
+    """Fraction of (n, 3) src points that land within tau of the tree's points after T."""
+    if len(src) == 0:
+        return 0.0
+    d, _ = tree.query(src @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau)
+    return float(np.mean(np.isfinite(d)))
+
+
+def yaw_hypotheses(sup_s: np.ndarray, sup_e: np.ndarray, step_deg: float = 15.0) -> list[np.ndarray]:
+    """End -> start guesses: rotations about z on a grid, translated so the support slabs' centroids meet."""
+    cs, ce = sup_s.mean(0), sup_e.mean(0)
+    out = []
+    for deg in np.arange(0.0, 360.0, step_deg):
+        T = rot_z(np.deg2rad(deg))
+        T[:3, 3] = cs - T[:3, :3] @ ce
+        out.append(T)
+    return out
+
+
+def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e: np.ndarray,
+                 voxel: float, gravity: bool = True, seed: int = 0, max_points: int = 3000) -> AlignResult:
+    """Find T_start_from_end locked on the base (see the module docstring).
+
+    pts_s, nrm_s : (n, 3) start-state points and normals; pts_e, nrm_e : (m, 3) end-state ones.
+    voxel : the fusion voxel size (metres); tolerances are multiples of it.
+    """
+    rng = np.random.default_rng(seed)
+
+    def sub(p, n):
+        idx = rng.choice(len(p), size=min(max_points, len(p)), replace=False)
+        return p[idx], n[idx]
+
+    cs, cns = sub(pts_s, nrm_s)
+    ce, cne = sub(pts_e, nrm_e)
+    size = float(np.linalg.norm(np.ptp(pts_s, axis=0)))
+    coarse = max(voxel * 2.0, size / 100)
+    tau = 2.0 * voxel
+    tree_s_coarse = cKDTree(cs)
+    sup_s, sup_e = support_mask(cs), support_mask(ce)
+
+    hyps = [np.eye(4)]
+    if gravity:
+        hyps += yaw_hypotheses(cs[sup_s], ce[sup_e])
+    n_yaw = len(hyps) - 1
+    feat_e, feat_s = fpfh_features(ce, cne, coarse), fpfh_features(cs, cns, coarse)
+    for k in range(2):
+        hyps.append(fpfh_ransac(ce, cne, cs, cns, coarse, seed=seed + k, src_feat=feat_e, dst_feat=feat_s))
+
+    tree = cKDTree(pts_s)
+
+    def score(T):
+        # fine tolerance: a coarse one cannot tell a flipped base from the right one
+        allf = inlier_fraction(ce, T, tree, tau)
+        if not gravity:
+            return allf
+        return inlier_fraction(ce[sup_e], T, tree, tau) + 0.5 * allf
+
+    best, best_score = None, -1.0
+    for k, T0 in enumerate(hyps):
+        T = T0
+        if gravity and k <= n_yaw:
+            # support slab onto support slab first: a large moving part cannot pull it away
+            for dist in (6 * coarse, 2 * coarse):
+                T = icp(ce[sup_e], cne[sup_e], cs[sup_s], cns[sup_s], T, max_dist=dist, iters=15)
+        else:
+            for dist in (6 * coarse, 2 * coarse):
+                T = icp(ce, cne, cs, cns, T, max_dist=dist, iters=15)
+        T = icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10)
+        sc = score(T)
+        if sc > best_score:
+            best, best_score = T, sc
+    # fine: many points, tightening tolerance (the robust kernel leaves moved parts out)
+    step = max(1, len(pts_e) // (4 * max_points))
+    T = best
+    for k in (3.0, 1.5):
+        T = icp(pts_e[::step], nrm_e[::step], pts_s, nrm_s, T, max_dist=k * voxel, iters=30)
+    d, _ = tree.query(pts_e @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau)
+    ok = np.isfinite(d)
+    sup_full = support_mask(pts_e)
+    supf = float(np.mean(ok[sup_full])) if gravity and sup_full.any() else float("nan")
+    return AlignResult(T, float(ok.mean()), supf, float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else np.nan,
+                       len(hyps))

@@ -1,0 +1,99 @@
+"""Stage 8: a joint model per moving part from its rigid motion.
+
+A rigid motion T = (R, t) is a screw: rotation by theta about an axis line plus a slide along it. A
+revolute joint is a screw without slide, a prismatic one a screw without rotation. Both models are fitted
+and judged by how far they move the part's own points from where T puts them (the model residual, in
+metres): the revolute residual is the slide |t . d|, the prismatic one the RMS of the rotation's effect on
+the points. A tiny rotation with a slide fits a revolute joint about a far-away axis exactly, so a
+revolute joint also needs a rotation above `min_angle_deg` and its axis near the part.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from .joints import Joint, joint_transform, transform_points
+
+
+@dataclass
+class JointFitConfig:
+    min_angle_deg: float = 1.0  # below this a motion is a translation
+    max_axis_dist: float = 1.5  # revolute axis within this many part sizes of the part's centre
+    min_motion: float = 1e-4  # metres; a smaller motion is no motion
+
+
+@dataclass
+class JointModel:
+    """type revolute|prismatic; direction (3,), origin (3,), value (rad or m, >= 0); residual_* in metres."""
+
+    type: str
+    direction: np.ndarray
+    origin: np.ndarray
+    value: float
+    residual_revolute: float
+    residual_prismatic: float
+
+    @property
+    def residual(self) -> float:
+        return self.residual_revolute if self.type == "revolute" else self.residual_prismatic
+
+    def transform(self) -> np.ndarray:
+        return joint_transform(self.type, self.origin, self.direction, self.value)
+
+
+def revolute_from_transform(T: np.ndarray, centre: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Screw decomposition of (4, 4) T: (unit axis d, point o on the axis nearest `centre`, angle >= 0 rad,
+    slide along d in metres)."""
+    rv = Rotation.from_matrix(T[:3, :3]).as_rotvec()
+    theta = float(np.linalg.norm(rv))
+    d = rv / theta if theta > 1e-12 else np.array([0.0, 0.0, 1.0])
+    t = T[:3, 3]
+    slide = float(t @ d)
+    t_perp = t - slide * d
+    o, *_ = np.linalg.lstsq(np.eye(3) - T[:3, :3], t_perp, rcond=None)
+    o = o + d * float((centre - o) @ d)
+    return d, o, theta, slide
+
+
+def fit_joint(T: np.ndarray, points: np.ndarray, cfg: JointFitConfig = JointFitConfig()) -> JointModel | None:
+    """Choose and fit the joint model of a part that moved by (4, 4) T (start -> end, start world).
+
+    points : (n, 3) the part's start-state points. Returns None when the part did not move.
+    """
+    P = np.asarray(points, dtype=float)
+    c = P.mean(0)
+    size = float(np.linalg.norm(np.ptp(P, axis=0)))
+    moved = transform_points(T, P)
+    disp = moved - P
+    if np.sqrt(np.mean(np.sum(disp ** 2, 1))) < cfg.min_motion:
+        return None
+    d, o, theta, slide = revolute_from_transform(T, c)
+    res_rev = abs(slide)
+    t_pri = disp.mean(0)
+    res_pri = float(np.sqrt(np.mean(np.sum((disp - t_pri) ** 2, 1))))
+    axis_dist = float(np.linalg.norm(np.cross(c - o, d)))
+    revolute = (np.degrees(theta) >= cfg.min_angle_deg and axis_dist <= cfg.max_axis_dist * size
+                and res_rev < res_pri)
+    if revolute:
+        return JointModel("revolute", d, o, theta, res_rev, res_pri)
+    dist = float(np.linalg.norm(t_pri))
+    return JointModel("prismatic", t_pri / max(dist, 1e-12), c, dist, res_rev, res_pri)
+
+
+def confidence(model: JointModel, fit_rmse: float, inlier_fraction: float, voxel: float) -> float:
+    """A number in [0, 1]: high when the data fit is tight (rmse well under a voxel), most of the part's
+    points are explained, and the chosen model beats the other clearly."""
+    other = model.residual_prismatic if model.type == "revolute" else model.residual_revolute
+    margin = 1.0 - np.exp(-max(other - model.residual, 0.0) / max(voxel, 1e-9))
+    data = float(np.exp(-max(fit_rmse, 0.0) / max(voxel, 1e-9)))
+    return float(np.clip(data * np.clip(inlier_fraction, 0, 1) ** 0.5 * margin, 0.0, 1.0))
+
+
+def to_joint(model: JointModel, name: str, parent: str, child: str, **kw) -> Joint:
+    """A Joint record: value_start 0, value_end the fitted value, limits covering both states."""
+    return Joint(name=name, type=model.type, parent=parent, child=child, origin=model.origin,
+                 direction=model.direction, value_start=0.0, value_end=float(model.value),
+                 limit=(0.0, float(model.value)), **kw)

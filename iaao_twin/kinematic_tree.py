@@ -1,0 +1,61 @@
+"""Stage 10: the kinematic tree. Each moving part hangs from the base unless the data shows it rides on
+another part: a stapler's second arm moves with the first, so its motion relative to the base is a
+composite that no single joint explains, while its motion relative to the first arm is a clean joint.
+
+Part k becomes a child of part j when (a) they touch in the start state, (b) the joint fitted to
+M_j^-1 M_k (k's motion relative to j) leaves a much smaller model residual than the one fitted to M_k,
+and (c) j is not itself (transitively) a child of k.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .joint_fit import fit_joint
+
+
+def _touch(a: np.ndarray, b: np.ndarray, dist: float) -> bool:
+    if len(a) == 0 or len(b) == 0:
+        return False
+    d, _ = cKDTree(b).query(a, distance_upper_bound=dist)
+    return bool(np.isfinite(d).any())
+
+
+def model_residual(T: np.ndarray, points: np.ndarray) -> float:
+    """Residual (metres) of the best single joint for motion T of (n, 3) points; 0 for no motion."""
+    m = fit_joint(T, points)
+    return 0.0 if m is None else m.residual
+
+
+def build_tree(points: np.ndarray, labels: np.ndarray, motions: list[np.ndarray], voxel: float,
+               gain: float = 4.0) -> list[int]:
+    """Parent index per part (labels 0..K, 0 = base with parent -1).
+
+    points (n, 3) start-state points, labels (n,) part per point, motions[k] (4, 4) start -> end of part k
+    in the start world (motions[0] = identity).
+    """
+    K = len(motions)
+    parents = [-1] + [0] * (K - 1)
+    pts = [points[labels == k] for k in range(K)]
+    floor = 0.5 * voxel  # residuals below this are noise: no reason to leave the base
+    for k in range(1, K):
+        r_base = model_residual(motions[k], pts[k])
+        best, best_r = 0, r_base
+        for j in range(1, K):
+            if j == k or not _touch(pts[k], pts[j], 3 * voxel) or _is_ancestor(parents, k, j):
+                continue
+            r = model_residual(np.linalg.inv(motions[j]) @ motions[k], pts[k])
+            if r * gain < best_r and r_base > floor:
+                best, best_r = j, r
+        parents[k] = best
+    return parents
+
+
+def _is_ancestor(parents: list[int], a: int, b: int) -> bool:
+    """True when a is b or an ancestor of b."""
+    while b >= 0:
+        if b == a:
+            return True
+        b = parents[b]
+    return False

@@ -1,0 +1,175 @@
+"""Stage 6: moving-part discovery.
+
+After global alignment, a start point whose place is empty in the end state has moved. "Empty" is judged
+with the end state's own cameras (free-space carving): the point has no end-state point near it AND some
+end view looked through its place (saw background, or a surface behind it). A point with no neighbour that
+no end view could see (hidden behind another part) is not evidence of motion; neither is one that the
+end views saw occupied. The same is done from the end state towards the start.
+
+The moved points are then split into rigidly moving groups by sequential fitting: spatial clusters of
+both states are paired, a rigid motion is fitted per pair from several starting poses (part_motion), the
+pair whose motion explains most points wins, its inliers form a part and leave the pool, and the rest is
+clustered again. A door and a drawer that touch in one state are one cluster there but move differently:
+the first fit takes one of them, the other is left over and found next round.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import part_motion
+from .gaussians import StateImages
+from .joints import transform_points
+
+
+def visibility_votes(points: np.ndarray, obs: StateImages, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Count, per point, the views that saw through its place and the views that saw a surface there.
+
+    points : (n, 3) in the world frame of `obs`. margin : depth tolerance (metres).
+    Returns (free (n,) int, occupied (n,) int).
+    """
+    V, H, W = obs.depth_m.shape
+    free = np.zeros(len(points), dtype=np.int32)
+    occ = np.zeros(len(points), dtype=np.int32)
+    P = points.astype(np.float64)
+    K = obs.K_cv
+    for v in range(V):
+        T_cam_world = np.linalg.inv(obs.T_world_cam_gl[v])
+        pc = P @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+        z = -pc[:, 2]
+        ok = z > 1e-6
+        u = np.floor(K[0, 0] * pc[:, 0] / np.where(ok, z, 1) + K[0, 2]).astype(np.int64)
+        r = np.floor(K[1, 1] * -pc[:, 1] / np.where(ok, z, 1) + K[1, 2]).astype(np.int64)
+        ok &= (u >= 0) & (u < W) & (r >= 0) & (r < H)
+        idx = np.flatnonzero(ok)
+        d = obs.depth_m[v, r[idx], u[idx]]
+        background = d <= 0
+        if obs.mask is not None:
+            background |= ~obs.mask[v, r[idx], u[idx]]
+        zi = z[idx]
+        free[idx] += (background | (d > zi + margin)).astype(np.int32)
+        occ[idx] += (~background & (np.abs(d - zi) <= margin)).astype(np.int32)
+    return free, occ
+
+
+def moved_mask(points: np.ndarray, other_points: np.ndarray, other_obs: StateImages, T_other_from_this: np.ndarray,
+               tau: float, margin: float, min_free: int = 2) -> np.ndarray:
+    """(n,) bool: points of one state whose place is empty in the other state.
+
+    points : (n, 3) in this state's world. other_points : (m, 3) the other state's points in THIS world
+    frame. T_other_from_this : (4, 4) maps this world into the other state's world (for its cameras).
+    """
+    d, _ = cKDTree(other_points).query(points, distance_upper_bound=tau)
+    cand = np.flatnonzero(~np.isfinite(d))
+    moved = np.zeros(len(points), dtype=bool)
+    if len(cand) == 0:
+        return moved
+    free, occ = visibility_votes(transform_points(T_other_from_this, points[cand]), other_obs, margin)
+    moved[cand] = (free >= min_free) & (free > occ)
+    return moved
+
+
+def dbscan(points: np.ndarray, eps: float, min_points: int = 4) -> np.ndarray:
+    """(n,) cluster label per (n, 3) point, -1 = noise (open3d DBSCAN)."""
+    from .global_align import to_o3d
+
+    if len(points) == 0:
+        return np.zeros(0, dtype=np.int64)
+    return np.asarray(to_o3d(points).cluster_dbscan(eps=eps, min_points=min_points))
+
+
+def clusters(points: np.ndarray, idx: np.ndarray, eps: float, min_size: int) -> list[np.ndarray]:
+    """Index arrays (into the full cloud) of the spatial clusters of points[idx] with >= min_size members,
+    largest first."""
+    lab = dbscan(points[idx], eps)
+    out = [idx[lab == c] for c in range(lab.max() + 1 if len(lab) else 0)]
+    return sorted([c for c in out if len(c) >= min_size], key=len, reverse=True)
+
+
+@dataclass
+class MovingPart:
+    """One rigidly moving group: T (4, 4) its motion start -> end in the start world frame;
+    idx_start / idx_end the moved points (start cloud / end cloud) that it explains; score = their count."""
+
+    T: np.ndarray
+    idx_start: np.ndarray
+    idx_end: np.ndarray
+    score: int
+
+
+def split_moving(ps: np.ndarray, ns: np.ndarray, moved_s: np.ndarray, qe: np.ndarray, ne: np.ndarray,
+                 moved_e: np.ndarray, voxel: float, min_points: int, max_parts: int = 12,
+                 seed: int = 0) -> list[MovingPart]:
+    """Sequentially fit rigid motions to the moved points (see the module docstring).
+
+    ps, ns : (n, 3) start points/normals; qe, ne : (m, 3) end points/normals mapped into the start world.
+    moved_s (n,) / moved_e (m,) bool from moved_mask.
+    """
+    rem_s, rem_e = np.flatnonzero(moved_s), np.flatnonzero(moved_e)
+    eps, tau = 2.5 * voxel, 2.0 * voxel
+    parts: list[MovingPart] = []
+    while len(parts) < max_parts and len(rem_s) >= min_points and len(rem_e) >= min_points:
+        cs = clusters(ps, rem_s, eps, min_points)
+        ce = clusters(qe, rem_e, eps, min_points)
+        best = None
+        for S in cs[:6]:
+            for E in ce[:6]:
+                fit = part_motion.best_motion(ps[S], ns[S], qe[E], ne[E], qe[rem_e], ne[rem_e], voxel,
+                                              seed=seed)
+                if best is None or fit.score > best[0].score:
+                    best = (fit, S)
+        if best is None or best[0].score < min_points:
+            break
+        fit, S = best
+        in_s, in_e = part_motion.inliers(ps[S], qe[rem_e], fit.T, tau)
+        if len(in_s) < min_points // 2 or len(in_e) < min_points // 2:
+            break
+        parts.append(MovingPart(fit.T, S[in_s], rem_e[in_e], int(len(in_s) + len(in_e))))
+        rem_s = np.setdiff1d(rem_s, S[in_s])
+        rem_e = np.setdiff1d(rem_e, rem_e[in_e])
+    return parts
+
+
+def assign_labels(ps: np.ndarray, qe: np.ndarray, motions: list[np.ndarray], seeds_s: dict[int, np.ndarray],
+                  seeds_e: dict[int, np.ndarray], tau: float, k: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Label every point of both states with the motion that explains it.
+
+    motions : list of (4, 4) start -> end motions in the start world, index 0 = the base (identity).
+    seeds_s / seeds_e : label -> indices already known (the inliers of the part fits).
+    A point that exactly one motion explains takes it; the others (explained by several, e.g. near a
+    hinge, or by none, e.g. hidden in the other state) take the vote of their k nearest decided points.
+    Returns (labels_start (n,), labels_end (m,)).
+    """
+    tree_q, tree_p = cKDTree(qe), cKDTree(ps)
+    fits_s = np.stack([np.isfinite(tree_q.query(transform_points(T, ps), distance_upper_bound=tau)[0])
+                       for T in motions], 1)
+    fits_e = np.stack([np.isfinite(tree_p.query(transform_points(np.linalg.inv(T), qe),
+                                                distance_upper_bound=tau)[0]) for T in motions], 1)
+    return (_vote(ps, fits_s, seeds_s, k), _vote(qe, fits_e, seeds_e, k))
+
+
+def _vote(points: np.ndarray, fits: np.ndarray, seeds: dict[int, np.ndarray], k: int) -> np.ndarray:
+    """Labels from unique fits and seeds, the undecided filled by k-nearest-neighbour votes among the
+    labels they fit (or among all labels when they fit none)."""
+    n, L = fits.shape
+    lab = np.full(n, -1)
+    one = fits.sum(1) == 1
+    lab[one] = np.argmax(fits[one], 1)
+    for label, idx in seeds.items():
+        lab[idx] = label
+    decided = np.flatnonzero(lab >= 0)
+    und = np.flatnonzero(lab < 0)
+    if len(und) and len(decided):
+        _, nb = cKDTree(points[decided]).query(points[und], k=min(k, len(decided)))
+        nb = nb.reshape(len(und), -1)
+        votes = np.zeros((len(und), L))
+        for j in range(nb.shape[1]):
+            np.add.at(votes, (np.arange(len(und)), lab[decided[nb[:, j]]]), 1.0)
+        allowed = np.where(fits[und].any(1, keepdims=True), fits[und], True)
+        votes = np.where(allowed, votes + 1e-3, -1)  # ties and no votes: the allowed label first
+        lab[und] = np.argmax(votes, 1)
+    lab[lab < 0] = 0
+    return lab
