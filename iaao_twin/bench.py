@@ -274,6 +274,7 @@ def _collect_outputs(rec: dict[str, Any], twin: Path) -> None:
     rec["joints"] = metrics.get("joints", []) if metrics else []
     rec["missing"] = metrics.get("missing", []) if metrics else []
     rec["extra"] = metrics.get("extra", []) if metrics else []
+    rec["global_motion"] = metrics.get("global_motion") if metrics else None
     tj = _read(twin / "twin.json")
     rec["reconstruct_timings"] = tj.get("timings", {}) if isinstance(tj, dict) else {}
     rec["verify"] = verify_summary(_read(twin / "verify.json"))

@@ -9,6 +9,9 @@ a prediction are "missing", predictions left without a GT joint are "extra": bot
 Chamfer distances, at the start state: CD-s = the predicted static part(s) (the base and every part that is
 no joint's child) vs GT start_static; CD-m = a matched joint's child part vs the GT moving part of that
 joint; CD-w = the union of all predicted parts vs the union of the GT static and moving parts.
+
+Not a paper metric, but reported because captures may move the whole object (`capture --misalign`): the
+error of the twin's global motion end -> start against the GT one.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ from scipy.optimize import linear_sum_assignment
 from .errors import UserError
 from .fsutil import read_json, write_json
 from .joints import Joint
-from .metrics import CD_SAMPLES, chamfer_distance, joint_errors
+from .metrics import CD_SAMPLES, chamfer_distance, joint_errors, rotation_geodesic_deg
 from .twin_format import Twin, load_twin
 
 SUMMARY_KEYS = ("axis_ang", "axis_pos", "part_motion", "cd_s", "cd_m", "cd_w")
@@ -45,12 +48,14 @@ def resolve_gt_dir(gt: Path) -> Path:
                     "(real captures have no ground truth to evaluate against)")
 
 
-def load_gt(gt_dir: Path) -> tuple[list[Joint], list[Joint], dict[str, Path], Path]:
-    """Read gt.json: (moving joints, non-moving joints, {moving joint name: start mesh path}, static mesh).
+def load_gt(gt_dir: Path) -> tuple[list[Joint], list[Joint], dict[str, Path], Path, np.ndarray]:
+    """Read gt.json: (moving joints, non-moving joints, {moving joint name: start mesh path}, static mesh,
+    global motion end -> start (4, 4)).
 
     A joint without a "moving" key counts as moving when its start and end values differ.
     """
     data = read_json(gt_dir / "gt.json", "ground-truth file")
+    global_motion = np.asarray(data.get("global_motion", np.eye(4)), dtype=float).reshape(4, 4)
     moving, still, meshes = [], [], {}
     for jd in data.get("joints", []):
         try:
@@ -65,7 +70,18 @@ def load_gt(gt_dir: Path) -> tuple[list[Joint], list[Joint], dict[str, Path], Pa
         moving.append(j)
         if jd.get("mesh_start"):
             meshes[j.name] = gt_dir / jd["mesh_start"]
-    return moving, still, meshes, gt_dir / "meshes" / "start_static.ply"
+    return moving, still, meshes, gt_dir / "meshes" / "start_static.ply", global_motion
+
+
+def global_motion_error(T_pred: np.ndarray, T_gt: np.ndarray) -> dict[str, float]:
+    """Error of the recovered global motion end -> start (4, 4) against the GT one: rotation (degrees,
+    geodesic), translation (object units) and the predicted scale (a similarity transform may scale)."""
+    T_pred, T_gt = np.asarray(T_pred, dtype=float), np.asarray(T_gt, dtype=float)
+    scale = float(np.cbrt(np.linalg.det(T_pred[:3, :3])))
+    if not np.isfinite(scale) or scale <= 0:
+        return {"rot_err_deg": float("nan"), "trans_err": float("nan"), "scale": scale}
+    return {"rot_err_deg": rotation_geodesic_deg(T_pred[:3, :3] / scale, T_gt[:3, :3]),
+            "trans_err": float(np.linalg.norm(T_pred[:3, 3] - T_gt[:3, 3])), "scale": scale}
 
 
 def load_mesh(path: Path) -> trimesh.Trimesh:
@@ -139,7 +155,7 @@ def evaluate(twin_dir: Path, gt_dir: Path, n_samples: int = CD_SAMPLES, seed: in
     twin_dir = Path(twin_dir)
     gt_dir = resolve_gt_dir(gt_dir)
     twin = load_twin(twin_dir)
-    gt_moving, gt_still, gt_mesh_paths, gt_static_path = load_gt(gt_dir)
+    gt_moving, gt_still, gt_mesh_paths, gt_static_path, gt_global = load_gt(gt_dir)
     pred_meshes = _part_meshes(twin, twin_dir)
     gt_meshes = {name: load_mesh(p) for name, p in gt_mesh_paths.items()}
     gt_static = load_mesh(gt_static_path)
@@ -183,6 +199,7 @@ def evaluate(twin_dir: Path, gt_dir: Path, n_samples: int = CD_SAMPLES, seed: in
         "extra": [{"pred": twin.joints[p].name, "type": twin.joints[p].type, "child": twin.joints[p].child,
                    "confidence": twin.joints[p].confidence} for p in extra],
         "not_observed": [{"gt": j.name, "type": j.type, "label": j.label} for j in gt_still],
+        "global_motion": global_motion_error(twin.global_motion, gt_global),
         "notes": notes,
     }
     if write:
@@ -225,6 +242,8 @@ def format_result(result: dict[str, Any]) -> str:
                       [["mean", *[s[k] for k in SUMMARY_KEYS]]]),
            f"joints: {s['n_matched']} matched of {s['n_gt_moving']} moving in GT, {s['n_missing']} missing, "
            f"{s['n_extra']} extra",
+           "global motion end->start: rotation error {rot_err_deg:.3f} deg, translation error {trans_err:.4f} "
+           "units, scale {scale:.4f}".format(**result["global_motion"]),
            "units: Axis Ang deg; Axis Pos 0.1 units; Part Motion deg (revolute) / units (prismatic); "
            "CD x1000 squared L2"]
     out += [f"note: {n}" for n in result["notes"]]

@@ -147,3 +147,18 @@ def test_cli_evaluate_bad_input(tmp_path, capsys):
     (gt / "meshes" / "start_dynamic_1.ply").unlink()
     with pytest.raises(UserError, match="start_dynamic_1.ply is missing"):
         evaluate(twin, gt)
+
+
+def test_global_motion_error():
+    from iaao_twin.evaluate import global_motion_error
+    from scipy.spatial.transform import Rotation
+
+    T_gt = np.eye(4)
+    T_gt[:3, :3] = Rotation.from_euler("z", 20, degrees=True).as_matrix()
+    T_gt[:3, 3] = [0.1, 0.2, 0.0]
+    T_pred = T_gt.copy()
+    T_pred[:3, :3] = 1.02 * Rotation.from_euler("z", 21.5, degrees=True).as_matrix()
+    T_pred[:3, 3] += [0.0, 0.0, 0.03]
+    e = global_motion_error(T_pred, T_gt)
+    assert e["rot_err_deg"] == pytest.approx(1.5) and e["trans_err"] == pytest.approx(0.03)
+    assert e["scale"] == pytest.approx(1.02)
