@@ -46,7 +46,7 @@ class BenchConfig:
     views: int | None = None  # None: capture's default
     resolution: int | None = None
     objects: list[str] | None = None  # keep only these object names / ids
-    noise_mm: float = 2.0  # the noise variant's --depth-noise (mm at 1 m)
+    noise_mm: float = 1.5  # the noise variant's --depth-noise (mm at 1 m), "like a consumer RGB-D camera"
     misalign_deg: float | None = None  # the misalign variant's angle; None: capture's default
     stage_timeout_s: float = 3600.0
     overwrite: bool = False

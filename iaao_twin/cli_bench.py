@@ -34,8 +34,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--resolution", type=int, metavar="PX", help="image size in pixels (default: capture's)")
     p.add_argument("--objects", type=_names,
                    help="comma-separated object names or PartNet-Mobility ids of the suite to keep")
-    p.add_argument("--noise-mm", type=float, default=2.0,
-                   help="depth noise of the noise variant, mm at 1 m (default: 2.0)")
+    p.add_argument("--noise-mm", type=float, default=1.5,
+                   help="depth noise of the noise variant, std in mm at 1 m "
+                        "(default: 1.5, like a consumer RGB-D camera)")
     p.add_argument("--misalign-deg", type=float,
                    help="rotation of the misalign variant, degrees (default: capture's default)")
     p.add_argument("--stage-timeout", type=float, default=3600.0, metavar="S",
