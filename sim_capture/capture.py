@@ -59,10 +59,10 @@ class Source:
 
 def _scene_names() -> list[str]:
     try:
-        from scenes import list_scenes
-    except ImportError:
+        from scenes import scene_names
+    except ImportError:  # the scenes package is optional for plain asset folders
         return []
-    return [s if isinstance(s, str) else s.name for s in list_scenes()]
+    return list(scene_names())
 
 
 def resolve_source(source: str) -> Source:
@@ -175,7 +175,7 @@ def capture(cfg: CaptureConfig, renderer=None) -> Path:
     t_gt = time.perf_counter()
 
     with atomic_output_dir(cfg.output, cfg.overwrite) as tmp:
-        render_s, sheet_rows = _render_states(cfg, renderer, asset, (start, end), tmp, metres_per_unit)
+        render_t, sheet_rows = _render_states(cfg, renderer, asset, (start, end), tmp, metres_per_unit)
         t_render = time.perf_counter()
         joints = gt.joints_world(asset, states, start.poses)
         global_motion = np.linalg.inv(P)
@@ -184,7 +184,7 @@ def capture(cfg: CaptureConfig, renderer=None) -> Path:
                          gt.trans_record(joints, moving, global_motion, cfg.source), gt.link_ids(asset))
         if cfg.contact_sheet:
             write_contact_sheet(tmp / "contact_sheet.png", sheet_rows)
-        timings = {"load_s": t_load - t0, "ground_truth_s": t_gt - t_load, "render_and_write_s": render_s,
+        timings = {"load_s": t_load - t0, "ground_truth_s": t_gt - t_load, **render_t,
                    "gt_files_s": time.perf_counter() - t_render, "total_s": time.perf_counter() - t0}
         write_json(tmp / "capture.json", _capture_meta(cfg, src, asset, states, moving, size, metres_per_unit,
                                                        P, start.rig, renderer, timings))
@@ -200,6 +200,7 @@ def _render_states(cfg: CaptureConfig, renderer, asset: Asset, scenes, out: Path
     sheet_idx = set(np.linspace(0, cfg.views - 1, min(CONTACT_SHEET_VIEWS, cfg.views)).round().astype(int).tolist())
     rows: dict[str, list] = {}
     t = time.perf_counter()
+    t_first = None  # the first picture of a process includes shader compilation: timed apart
     bar = tqdm(total=2 * cfg.views, desc="capture", unit="view", disable=not cfg.progress, leave=False)
     # PNG encoding runs in threads (zlib releases the GIL) while the next view renders.
     with ThreadPoolExecutor(max_workers=2) as pool:
@@ -215,6 +216,8 @@ def _render_states(cfg: CaptureConfig, renderer, asset: Asset, scenes, out: Path
             rows[st.name] = []
             for i, T in enumerate(st.rig.poses):
                 v = renderer.render(cam, T)
+                if t_first is None:
+                    t_first = time.perf_counter()
                 depth = v.depth
                 if cfg.depth_noise_mm > 0:
                     depth = depth_noise.apply_depth_noise(depth * metres_per_unit, v.points_cam_gl * metres_per_unit,
@@ -227,7 +230,9 @@ def _render_states(cfg: CaptureConfig, renderer, asset: Asset, scenes, out: Path
         for f in futures:
             f.result()  # re-raise any write error
     bar.close()
-    return time.perf_counter() - t, rows
+    t_end = time.perf_counter()
+    return {"render_and_write_s": t_end - t, "first_view_s": t_first - t,
+            "views_per_second": (2 * cfg.views - 1) / (t_end - t_first) if cfg.views > 1 else None}, rows
 
 
 def _write_view(out: Path, state: str, i: int, v, depth: np.ndarray, lut: np.ndarray) -> None:
@@ -245,7 +250,6 @@ def _capture_meta(cfg, src: Source, asset: Asset, states, moving, size, metres_p
                   timings) -> dict:
     opts = asdict(cfg)
     opts["output"] = str(cfg.output)
-    n = 2 * cfg.views
     return {
         "tool": "iaao-twin capture", "version": __version__,
         "asset": str(Path(src.asset_dir).resolve()), "asset_name": asset.name, "scene": src.scene,
@@ -264,7 +268,7 @@ def _capture_meta(cfg, src: Source, asset: Asset, states, moving, size, metres_p
         "depth_units": "depth PNG = world (object) units x 1000; metres = units x metres_per_unit",
         "renderer": {"engine": "sapien", "vulkan": renderer.device_name},
         "timings": timings,
-        "views_per_second": n / timings["render_and_write_s"] if timings["render_and_write_s"] > 0 else None,
+        "views_per_second": timings["views_per_second"],
     }
 
 
@@ -287,5 +291,9 @@ def summary(capture_dir: Path) -> str:
             f"{m['resolution']}x{m['resolution']} px into {Path(capture_dir)}: {len(moving)} of {len(g['joints'])} "
             f"movable joints move: {jtxt}.{mis}{noise}; object size {m['object_size_m']:.3g} m "
             f"({m['metres_per_unit']:.3g} m per unit), camera distance {m['camera_distance_units']:.3g} units. "
-            f"Rendering {m['views_per_second']:.1f} views/s with {m['renderer']['vulkan']}, "
-            f"{m['timings']['total_s']:.1f} s in all. Ground truth in gt/, overview in contact_sheet.png.")
+            f"Rendered with {m['renderer']['vulkan']}{_speed(m)}, {m['timings']['total_s']:.1f} s in all. Ground truth in gt/, overview in contact_sheet.png.")
+
+
+def _speed(m: dict) -> str:
+    vps = m.get("views_per_second")
+    return f" at {vps:.1f} views/s after a first view of {m['timings']['first_view_s']:.1f} s" if vps else ""

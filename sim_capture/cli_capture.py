@@ -42,14 +42,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def list_scenes_text() -> str:
-    from scenes import DEFAULT_SCENE, get_scene, list_scenes
+    from scenes import DEFAULT_SCENE, list_scenes
 
     lines = []
-    for s in list_scenes():
-        name = s if isinstance(s, str) else s.name
-        info = get_scene(name)
-        mark = " (default)" if name == DEFAULT_SCENE else ""
-        lines.append(f"{name:12s} {info.description}{mark}")
+    for info in list_scenes():
+        mark = " (default)" if info.name == DEFAULT_SCENE else ""
+        joints = ", ".join(f"{j} {a:g}->{b:g}" for j, (a, b) in info.default_state.items())
+        lines.append(f"{info.name:10s} {info.description}{mark}; default state: {joints}")
     return "\n".join(lines)
 
 
