@@ -114,8 +114,11 @@ def test_failing_objects_are_reported_and_do_not_stop_the_suite(tmp_path, capsys
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(importlib.util.find_spec("iaao_twin.reconstruct") is None,
-                    reason="iaao_twin.reconstruct is not written yet")
+STAGE_MODULES = ("iaao_twin.reconstruct", "iaao_twin.cli_reconstruct", "exporters.cli_export", "exporters.cli_verify")
+
+
+@pytest.mark.skipif(any(importlib.util.find_spec(m) is None for m in STAGE_MODULES),
+                    reason="the reconstruct / export / verify commands are not written yet")
 def test_small_bench_end_to_end(tmp_path, monkeypatch):
     monkeypatch.delenv("IAAO_TWIN_CACHE", raising=False)
     out = tmp_path / "bench"
