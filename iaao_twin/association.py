@@ -21,6 +21,7 @@ from scipy.optimize import linear_sum_assignment
 
 from .joints import transform_points
 from .mask_clustering import Proposals
+from .part_mesh import import_open3d
 
 
 @dataclass
@@ -96,8 +97,7 @@ def shape_similarity(e_a: np.ndarray, e_b: np.ndarray, floor: float = 0.01) -> n
 
 def fpfh_means(props: Proposals, pts: np.ndarray, max_points: int = 2000, seed: int = 0) -> np.ndarray:
     """(k, 33) mean FPFH histogram (normalised to sum 1) of each proposal's points."""
-    import open3d as o3d
-
+    o3d = import_open3d()
     rng = np.random.default_rng(seed)
     out = np.zeros((props.n, 33))
     pts = np.asarray(pts, float)

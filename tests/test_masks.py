@@ -6,6 +6,7 @@ per-pixel box ids, in the project's camera conventions (K_cv with pixel centres 
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +18,9 @@ from iaao_twin.cameras import GL_TO_CV, backproject, look_at_gl
 from iaao_twin.capture_format import save_depth_png, save_transforms
 from iaao_twin.errors import UserError
 from iaao_twin.masks import GeometricMaskGenerator, get_mask_generator
+
+# open3d's OpenMP threads spin when idle, which is very slow on a busy machine (see part_mesh.import_open3d)
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 W = H = 96
 K = np.array([[90.0, 0, W / 2], [0, 90.0, H / 2], [0, 0, 1]])

@@ -1,0 +1,110 @@
+"""Stage 9 part meshes: TSDF accuracy on boxes, per-part separation, and state fusion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial.transform import Rotation
+
+from iaao_twin.capture_format import load_capture
+from iaao_twin.part_mesh import PartMeshConfig, _moved_camera, fuse_part_meshes
+from test_masks import render, ring_poses, two_boxes, write_capture
+
+VOXEL = 0.01
+
+
+def _dist_to(box: trimesh.Trimesh, pts: np.ndarray) -> np.ndarray:
+    """(n,) distance of points to the surface of an axis-aligned box mesh (analytic)."""
+    lo, hi = box.bounds
+    out = np.linalg.norm(np.maximum(np.maximum(lo - pts, pts - hi), 0), axis=1)
+    inside = np.min(np.minimum(pts - lo, hi - pts), axis=1)
+    return np.where(out > 0, out, np.abs(inside))
+
+
+def _covered(mesh: trimesh.Trimesh, pts: np.ndarray, tol: float) -> float:
+    """Fraction of pts within tol of the mesh surface (dense surface samples, nearest neighbour)."""
+    from scipy.spatial import cKDTree
+
+    surf, _ = trimesh.sample.sample_surface(mesh, 40000, seed=0)
+    return float(np.mean(cKDTree(surf).query(pts)[0] < tol))
+
+
+def _box():
+    m = trimesh.creation.box((0.4, 0.4, 0.4))
+    m.apply_translation((0, 0, 0.2))
+    return m
+
+
+def _face_samples(mesh, normal, n=400, seed=0):
+    """Points sampled on the box face whose outward normal is `normal`, kept away from its edges."""
+    pts, fi = trimesh.sample.sample_surface(mesh, 4 * n, seed=seed)
+    on = mesh.face_normals[fi] @ np.asarray(normal, float) > 0.99
+    pts = pts[on]
+    c = pts.mean(0)
+    inner = np.all(np.abs(pts - c) < 0.17, axis=1)
+    return pts[inner][:n]
+
+
+def test_two_boxes_fuse_into_accurate_separate_parts(tmp_path):
+    boxes = two_boxes()
+    views = [render(boxes, T) for T in ring_poses(8)]
+    cap = load_capture(write_capture(tmp_path, views, views))
+    labels = {"start": [v.ids for v in views]}
+    meshes = fuse_part_meshes(cap, labels, {}, VOXEL)
+    assert sorted(meshes) == [0, 1]
+    for k, (box, color) in enumerate(boxes):
+        m = meshes[k]
+        d = _dist_to(box, m.vertices)
+        assert np.mean(d) < VOXEL and np.percentile(d, 95) < 1.5 * VOXEL
+        # the visible surface is covered: side faces' samples lie on the mesh
+        side = _face_samples(box, (0, -1, 0)) if k == 0 else _face_samples(box, (0, 1, 0))
+        assert _covered(m, side, 1.5 * VOXEL) > 0.9
+        assert np.allclose(np.median(m.visual.vertex_colors[:, :3], axis=0), color, atol=3)
+        assert len(m.split(only_watertight=False)) <= 2
+
+
+def test_state_fusion_fills_a_face_only_the_end_state_sees(tmp_path):
+    box = _box()
+    # the end state turned the box by 180 degrees about its vertical axis and shifted it
+    M = np.eye(4)
+    M[:3, :3] = Rotation.from_euler("z", 180, degrees=True).as_matrix()
+    M[:3, 3] = (0.05, 0.02, 0.0)
+    moved = box.copy()
+    moved.apply_transform(M)
+    poses = ring_poses(6, start_deg=-50, span_deg=100)  # all cameras on the +x side
+    start = [render([(box, (180, 120, 60))], T) for T in poses]
+    end = [render([(moved, (180, 120, 60))], T) for T in poses]
+    cap = load_capture(write_capture(tmp_path, start, end))
+    labels = {"start": [v.ids for v in start], "end": [v.ids for v in end]}
+    hidden = _face_samples(box, (-1, 0, 0))  # the -x face: never seen at the start
+    only_start = fuse_part_meshes(cap, labels, {}, VOXEL)[0]
+    fused = fuse_part_meshes(cap, labels, {0: np.linalg.inv(M)}, VOXEL)[0]
+    assert _covered(only_start, hidden, 1.5 * VOXEL) < 0.1
+    assert _covered(fused, hidden, 1.5 * VOXEL) > 0.9
+    d = _dist_to(box, fused.vertices)
+    assert np.mean(d) < VOXEL and np.percentile(d, 95) < 1.5 * VOXEL
+
+
+def test_similarity_motion_maps_cameras_and_scales_depth():
+    T = np.eye(4)
+    T[:3, :3] = 2.0 * Rotation.from_euler("x", 30, degrees=True).as_matrix()
+    T[:3, 3] = (1, 2, 3)
+    cam = np.eye(4)
+    cam[:3, 3] = (0.5, 0, 1)
+    pose, s = _moved_camera(T, cam)
+    assert s == pytest.approx(2.0)
+    p_cam = np.array([0.1, -0.2, -1.0])
+    expect = T[:3, :3] @ (cam[:3, :3] @ p_cam + cam[:3, 3]) + T[:3, 3]
+    np.testing.assert_allclose(pose[:3, :3] @ (s * p_cam) + pose[:3, 3], expect)
+
+
+def test_bad_arguments(tmp_path):
+    views = [render(two_boxes(), T) for T in ring_poses(4)]
+    cap = load_capture(write_capture(tmp_path, views, views))
+    with pytest.raises(ValueError, match="voxel_size"):
+        fuse_part_meshes(cap, {"start": [v.ids for v in views]}, {}, 0.0)
+    with pytest.raises(ValueError, match="4 frames"):
+        fuse_part_meshes(cap, {"start": [v.ids for v in views[:2]]}, {}, VOXEL)
+    # a view set to None is skipped; all None gives no mesh, not an error
+    assert fuse_part_meshes(cap, {"start": [None] * 4}, {}, VOXEL, PartMeshConfig()) == {}
