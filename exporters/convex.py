@@ -1,0 +1,270 @@
+"""Convex decomposition of part meshes with CoACD: preprocessing, a hull cache, parallel over parts.
+
+CoACD is slow and unstable on open, overlapping or noisy meshes (ENVIRONMENT.md: 38-50 s for one
+non-watertight cabinet body). So each mesh is first made watertight by a voxel remesh (surface samples
+marked in a grid, holes filled, marching cubes) and simplified by quadric decimation; CoACD then runs
+with its own preprocessing off. Results are cached by a hash of the input mesh and the settings under
+$IAAO_TWIN_CACHE/coacd (default ~/.cache/iaao-twin/coacd), so a second export is fast.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import multiprocessing
+import os
+import tempfile
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+import trimesh
+
+CACHE_VERSION = "2"
+
+
+@dataclass(frozen=True)
+class ConvexSettings:
+    threshold: float = 0.08  # CoACD concavity threshold (smaller = more, tighter hulls)
+    max_hulls: int = 12  # upper bound on hulls per part (-1 = no bound)
+    voxel_resolution: int = 48  # voxels along the longest side for the watertight remesh
+    target_faces: int = 2000  # faces after simplification, before CoACD
+    max_hull_vertices: int = 64  # vertices per hull (MuJoCo collides faster with small hulls)
+    # CoACD search effort, well below its defaults (resolution 2000, nodes 20, iterations 150, depth 3):
+    # on a 2-core CPU the defaults took 18-70 s for one cabinet body, these 1.6-8.5 s
+    sample_resolution: int = 500
+    mcts_nodes: int = 10
+    mcts_iterations: int = 20
+    mcts_max_depth: int = 2
+    seed: int = 0
+
+
+def cache_dir() -> Path:
+    return Path(os.environ.get("IAAO_TWIN_CACHE", Path.home() / ".cache" / "iaao-twin")) / "coacd"
+
+
+def mesh_key(mesh: trimesh.Trimesh, settings: ConvexSettings) -> str:
+    """Hash of the mesh geometry (float64 vertices, int64 faces) and the settings."""
+    h = hashlib.sha256()
+    h.update(CACHE_VERSION.encode())
+    h.update(np.ascontiguousarray(mesh.vertices, dtype=np.float64).tobytes())
+    h.update(np.ascontiguousarray(mesh.faces, dtype=np.int64).tobytes())
+    h.update(repr(sorted(asdict(settings).items())).encode())
+    return h.hexdigest()[:32]
+
+
+def watertight_remesh(mesh: trimesh.Trimesh, resolution: int, seed: int = 0) -> trimesh.Trimesh:
+    """A closed surface around `mesh` (vertices (n, 3) in the mesh frame), at most ~1 voxel larger.
+
+    Surface samples are marked in a voxel grid with `resolution` cells along the longest side; enclosed
+    cavities are filled; marching cubes extracts the boundary. Thin walls stay at least one voxel thick.
+    """
+    from scipy import ndimage
+    from skimage import measure
+
+    lo, hi = mesh.bounds
+    pitch = float((hi - lo).max()) / resolution
+    n_samples = int(np.clip(mesh.area / pitch**2 * 8, 20000, 400000))
+    pts, _ = trimesh.sample.sample_surface(mesh, n_samples, seed=seed)
+    pts = np.vstack([pts, mesh.vertices])
+    pad = 2
+    idx = np.floor((pts - lo) / pitch).astype(np.int64) + pad
+    grid = np.zeros(idx.max(axis=0) + pad + 1, dtype=bool)
+    grid[tuple(idx.T)] = True
+    grid = ndimage.binary_fill_holes(grid)
+    verts, faces, _, _ = measure.marching_cubes(grid.astype(np.float32), 0.5)
+    verts = (verts - pad + 0.5) * pitch + lo
+    return trimesh.Trimesh(verts, faces[:, ::-1], process=True)
+
+
+def simplify(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
+    """Quadric decimation to about `target_faces` faces (open3d); unchanged when already small."""
+    if len(mesh.faces) <= target_faces:
+        return mesh
+    import open3d as o3d
+
+    om = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices),
+                                   o3d.utility.Vector3iVector(mesh.faces))
+    om = om.simplify_quadric_decimation(int(target_faces))
+    return trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=True)
+
+
+def union_of_volumes(mesh: trimesh.Trimesh) -> trimesh.Trimesh | None:
+    """Exact boolean union (manifold3d) when every connected piece bounds a volume, else None.
+
+    Overlapping closed pieces (an assembly of boxes) are not a valid CoACD input: it can crash on them.
+    """
+    # split on the file's own vertex indices: merging coincident vertices first would glue touching
+    # pieces into one non-manifold piece
+    raw = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
+    pieces = [trimesh.Trimesh(p.vertices, p.faces, process=True) for p in raw.split(only_watertight=False)]
+    if len(pieces) < 2 or not all(p.is_watertight and p.is_volume for p in pieces):
+        return None
+    try:
+        out = trimesh.boolean.union(pieces, engine="manifold")
+    except Exception:  # manifold refuses odd input: the voxel remesh handles it
+        return None
+    return out if out.is_watertight and out.is_volume else None
+
+
+def preprocess(mesh: trimesh.Trimesh, settings: ConvexSettings) -> trimesh.Trimesh:
+    """One closed, small surface: kept as is when it already is one; an exact union of closed pieces;
+    otherwise a voxel remesh. Then simplified."""
+    merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+    if merged.is_watertight and merged.is_volume and merged.body_count == 1:
+        mesh = merged
+    else:
+        mesh = union_of_volumes(mesh) or watertight_remesh(merged, settings.voxel_resolution, settings.seed)
+    return simplify(mesh, settings.target_faces)
+
+
+def _decompose_uncached(vertices: np.ndarray, faces: np.ndarray, settings: ConvexSettings
+                        ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Run preprocessing and CoACD on one mesh; returns [(hull vertices (k, 3), hull faces (m, 3))]."""
+    import coacd
+
+    coacd.set_log_level("error")
+    raw = trimesh.Trimesh(vertices, faces, process=False)
+    hulls = convex_pieces(raw, settings.max_hulls)
+    if hulls is None:
+        mesh = preprocess(raw, settings)
+        # CoACD's own merge step (max_convex_hull) took ~9 s for one body here; merge_hulls does it in <1 s
+        parts = coacd.run_coacd(
+            coacd.Mesh(mesh.vertices, mesh.faces), threshold=settings.threshold, max_convex_hull=-1,
+            preprocess_mode="off", resolution=settings.sample_resolution, mcts_nodes=settings.mcts_nodes,
+            mcts_iterations=settings.mcts_iterations, mcts_max_depth=settings.mcts_max_depth, merge=False,
+            max_ch_vertex=settings.max_hull_vertices, seed=settings.seed)
+        hulls = [np.asarray(v) for v, _ in parts if len(v) >= 4]
+        if not hulls:  # CoACD returned nothing: the convex hull is the honest fallback
+            hulls = [np.asarray(mesh.vertices)]
+        hulls = merge_hulls(hulls, settings.max_hulls)
+    out = []
+    for pts in hulls:
+        hull = trimesh.convex.convex_hull(pts)  # consistent outward faces
+        out.append((np.asarray(hull.vertices), np.asarray(hull.faces)))
+    return out
+
+
+def convex_pieces(mesh: trimesh.Trimesh, max_hulls: int) -> list[np.ndarray] | None:
+    """The pieces' vertices when the mesh is already a few closed convex pieces (an assembly of boxes),
+    else None. Each returned piece is its own exact hull, so CoACD is not needed."""
+    pieces = mesh.split(only_watertight=False)
+    if max_hulls != -1 and len(pieces) > max_hulls:
+        return None
+    out = []
+    for p in pieces:
+        p = trimesh.Trimesh(p.vertices, p.faces, process=True)
+        if not (p.is_watertight and p.is_volume) or p.volume < 0.999 * p.convex_hull.volume:
+            return None
+        out.append(np.asarray(p.vertices))
+    return out
+
+
+def _hull_volume(points: np.ndarray) -> float:
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        return float(ConvexHull(points).volume)
+    except (QhullError, ValueError):
+        return 0.0
+
+
+def merge_hulls(hulls: list[np.ndarray], max_hulls: int) -> list[np.ndarray]:
+    """Greedily merge the pair of hulls whose joint hull adds the least volume until at most max_hulls.
+
+    hulls : list of (k_i, 3) vertex arrays of convex pieces. Returns the merged vertex arrays.
+    """
+    hulls = [np.asarray(h, dtype=float) for h in hulls]
+    if max_hulls == -1 or len(hulls) <= max_hulls:
+        return hulls
+    vol = [_hull_volume(h) for h in hulls]
+    cost: dict[tuple[int, int], float] = {}
+    alive = set(range(len(hulls)))
+
+    def pair_cost(i: int, j: int) -> float:
+        return _hull_volume(np.vstack([hulls[i], hulls[j]])) - vol[i] - vol[j]
+
+    for i in alive:
+        for j in alive:
+            if i < j:
+                cost[(i, j)] = pair_cost(i, j)
+    while len(alive) > max_hulls:
+        i, j = min(cost, key=cost.get)
+        merged = trimesh.convex.convex_hull(np.vstack([hulls[i], hulls[j]])).vertices
+        hulls.append(np.asarray(merged))
+        vol.append(_hull_volume(hulls[-1]))
+        alive -= {i, j}
+        cost = {k: v for k, v in cost.items() if i not in k and j not in k}
+        new = len(hulls) - 1
+        for k in alive:
+            cost[(k, new)] = pair_cost(k, new)
+        alive.add(new)
+    return [hulls[k] for k in sorted(alive)]
+
+
+def _load_cached(path: Path) -> list[trimesh.Trimesh] | None:
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path) as z:
+            n = int(z["n"])
+            return [trimesh.Trimesh(z[f"v{i}"], z[f"f{i}"], process=False) for i in range(n)]
+    except Exception:  # a corrupt cache entry is recomputed, never trusted
+        return None
+
+
+def _store_cached(path: Path, hulls: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    arrays = {"n": np.array(len(hulls))}
+    for i, (v, f) in enumerate(hulls):
+        arrays[f"v{i}"], arrays[f"f{i}"] = v, f
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".npz", dir=path.parent)
+    os.close(fd)
+    np.savez(tmp, **arrays)
+    os.replace(tmp, path)  # atomic: parallel exports never read a half-written entry
+
+
+@dataclass
+class DecompositionStats:
+    n_meshes: int = 0
+    n_cached: int = 0
+    n_hulls: int = 0
+
+
+def decompose_meshes(meshes: list[trimesh.Trimesh], settings: ConvexSettings, jobs: int | None = None,
+                     progress: bool = True) -> tuple[list[list[trimesh.Trimesh]], DecompositionStats]:
+    """Convex hulls of each mesh (same frame as the mesh), from the cache or CoACD in parallel processes.
+
+    Returns (hulls per mesh, statistics).
+    """
+    from tqdm import tqdm
+
+    keys = [mesh_key(m, settings) for m in meshes]
+    results: list[list[trimesh.Trimesh] | None] = [_load_cached(cache_dir() / f"{k}.npz") for k in keys]
+    todo = [i for i, r in enumerate(results) if r is None]
+    stats = DecompositionStats(n_meshes=len(meshes), n_cached=len(meshes) - len(todo))
+    if todo:
+        jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo)))
+        bar = tqdm(total=len(todo), desc="convex decomposition", unit="part", disable=not progress)
+        if jobs == 1:
+            computed = {}
+            for i in todo:
+                computed[i] = _decompose_uncached(meshes[i].vertices, meshes[i].faces, settings)
+                bar.update(1)
+        else:
+            # spawn: a clean process per worker (CoACD crashes in forked children)
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+                futures = {i: pool.submit(_decompose_uncached, np.asarray(meshes[i].vertices),
+                                          np.asarray(meshes[i].faces), settings) for i in todo}
+                computed = {}
+                for i, fut in futures.items():
+                    computed[i] = fut.result()
+                    bar.update(1)
+        bar.close()
+        for i, hulls in computed.items():
+            _store_cached(cache_dir() / f"{keys[i]}.npz", hulls)
+            results[i] = [trimesh.Trimesh(v, f, process=False) for v, f in hulls]
+    out = [r for r in results if r is not None]
+    stats.n_hulls = sum(len(r) for r in out)
+    return out, stats
