@@ -47,7 +47,7 @@ def build_scene(name: str, out: Path) -> None:
     write_asset(BUILDERS[name](), Path(out))
 
 
-def get_scene(name: str, cache_dir: Path | None = None) -> SceneInfo:
+def get_scene(name: str, cache_dir: Path | str | None = None) -> SceneInfo:
     """The built-in scene `name`, its asset folder built in the cache if needed.
 
     cache_dir: cache root instead of $IAAO_TWIN_CACHE (default ~/.cache/iaao-twin).
@@ -59,12 +59,12 @@ def get_scene(name: str, cache_dir: Path | None = None) -> SceneInfo:
     return SceneInfo(name, spec.description, folder, dict(spec.default_state))
 
 
-def list_scenes(cache_dir: Path | None = None) -> list[SceneInfo]:
+def list_scenes(cache_dir: Path | str | None = None) -> list[SceneInfo]:
     """All built-in scenes in a fixed order (the default first), each asset folder built if needed."""
     return [get_scene(name, cache_dir) for name in BUILDERS]
 
 
-def scene_asset_dir(name: str, cache_dir: Path | None = None) -> Path:
+def scene_asset_dir(name: str, cache_dir: Path | str | None = None) -> Path:
     """Where scene `name` is cached (it may not be built yet; get_scene builds it)."""
     _check_name(name)
     return _asset_dir(name, cache_dir)

@@ -39,12 +39,12 @@ def generator_hash() -> str:
     return h.hexdigest()[:10]
 
 
-def asset_dir(name: str, root: Path | None = None) -> Path:
+def asset_dir(name: str, root: Path | str | None = None) -> Path:
     """Where scene `name` is (or will be) cached."""
-    return (root or cache_root()) / "scenes" / f"{name}-{generator_hash()}"
+    return (Path(root) if root else cache_root()) / "scenes" / f"{name}-{generator_hash()}"
 
 
-def ensure_built(name: str, write: Callable[[Path], None], root: Path | None = None) -> Path:
+def ensure_built(name: str, write: Callable[[Path], None], root: Path | str | None = None) -> Path:
     """Return the cached folder of `name`, building it with write(tmp_folder) first if absent."""
     final = asset_dir(name, root)
     if (final / "mobility.urdf").is_file():

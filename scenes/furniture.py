@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .geometry import Box, Material, box_from_bounds
+from .geometry import Material, box_from_bounds
 from .spec import JointSpec, PartSpec
 
 GAP = 0.004        # gap between neighbouring fronts, and between a front and the carcass front plane

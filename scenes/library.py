@@ -154,8 +154,9 @@ def oven() -> AssetSpec:
     dx, dy = (x[0] + GAP / 2, x[1] - GAP / 2), (y[0] + GAP / 2, panel_y - GAP / 2)
     parts, joint = door(dx, dy, z[1] + GAP, "bottom", Material("enamel_black", (0.2, 0.2, 0.22)), "joint_0",
                         "link_1", "link_0", t=0.03, handle_length=0.5)
+    glass_mat = Material("glass", (0.2, 0.3, 0.38))
     glass = PartSpec("glass", (bb((dx[0] + 0.1, dy[0] + 0.1, z[1] + GAP + 0.03),
-                                  (dx[1] - 0.1, dy[1] - 0.12, z[1] + GAP + 0.033), Material("glass", (0.2, 0.3, 0.38))),))
+                                  (dx[1] - 0.1, dy[1] - 0.12, z[1] + GAP + 0.033), glass_mat),))
     links = [LinkSpec("link_0", "door", "door", (parts[0], glass, parts[1])), body]
     return AssetSpec("oven", "oven with a door hinged at its bottom edge under a control panel", "Oven", links,
                      [joint], "link_1", textures, {"joint_0": (0.0, math.radians(70))})

@@ -298,3 +298,17 @@ def test_sapien_loads_every_scene(infos):
         for link in art.get_links():
             np.testing.assert_allclose(link.entity_pose.to_transformation_matrix(),
                                        urdf.get_transform(link.name, "base"), atol=1e-5)
+
+
+def test_concurrent_builds_share_one_folder(tmp_path):
+    """Several processes building the same scene at once all get the same complete folder."""
+    import subprocess
+    import sys
+
+    code = "import sys, scenes; print(scenes.get_scene('storage', sys.argv[1]).asset_dir)"
+    procs = [subprocess.Popen([sys.executable, "-c", code, str(tmp_path)], stdout=subprocess.PIPE, text=True,
+                              cwd=Path(__file__).resolve().parents[1]) for _ in range(4)]
+    outs = {p.communicate(timeout=60)[0].strip() for p in procs}
+    assert all(p.returncode == 0 for p in procs)
+    assert len(outs) == 1 and (Path(outs.pop()) / "mobility.urdf").is_file()
+    assert len(list((tmp_path / "scenes").iterdir())) == 1  # no temporary folders left behind
