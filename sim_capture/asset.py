@@ -228,3 +228,24 @@ def link_mesh(link: Link) -> trimesh.Trimesh | None:
     if not parts:
         return None
     return trimesh.util.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def forward_kinematics(asset: Asset, values: dict[str, float], T_world_root: np.ndarray) -> dict[str, np.ndarray]:
+    """World pose (4, 4) float64 of every link for joint values by name (missing movable joints = 0)."""
+    from iaao_twin.joints import joint_transform
+
+    poses = {asset.root_link: np.asarray(T_world_root, dtype=float)}
+    children: dict[str, list[UrdfJoint]] = {}
+    for j in asset.joints.values():
+        children.setdefault(j.parent, []).append(j)
+    stack = [asset.root_link]
+    while stack:
+        parent = stack.pop()
+        for j in children.get(parent, []):
+            T = poses[parent] @ j.T_parent_joint
+            if j.movable:
+                kind = "prismatic" if j.type == "prismatic" else "revolute"
+                T = T @ joint_transform(kind, np.zeros(3), j.axis, float(values.get(j.name, 0.0)))
+            poses[j.child] = T
+            stack.append(j.child)
+    return poses

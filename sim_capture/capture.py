@@ -19,7 +19,7 @@ from iaao_twin.errors import UserError
 from iaao_twin.fsutil import atomic_output_dir, check_output_dir, write_json
 
 from . import depth_noise, ground_truth as gt
-from .asset import Asset, load_asset
+from .asset import Asset, forward_kinematics, load_asset
 from .camera_rig import Rig, make_rig
 from .contact_sheet import write_contact_sheet
 from .defaults import FOV_DEG, MISALIGN_TRANSLATION_FRACTION, RESOLUTION, VIEWS
@@ -27,6 +27,7 @@ from .states import JointState, choose_states
 
 STATES = ("start", "end")
 CONTACT_SHEET_VIEWS = 4
+POSE_AGREEMENT_TOL = 1e-4  # SAPIEN (float32) vs float64 URDF kinematics, world units
 
 
 @dataclass
@@ -135,12 +136,22 @@ def _qpos(renderer, states: dict[str, JointState], which: str) -> np.ndarray:
     return np.array([getattr(states[n], which) for n in names])
 
 
-def _pose_state(renderer, asset: Asset, name: str, qpos, T_root, link_meshes, groups, moving) -> StateScene:
+def _pose_state(renderer, asset: Asset, name: str, states: dict[str, JointState], T_root, link_meshes, groups,
+                moving) -> StateScene:
+    """Pose the articulation in one state; GT link poses come from float64 forward kinematics of the URDF,
+    checked against the poses SAPIEN renders."""
+    values = {n: getattr(s, name) for n, s in states.items()}
+    qpos = _qpos(renderer, states, name)
     renderer.set_state(qpos, T_root)
-    poses = renderer.link_poses()
-    if set(poses) != set(asset.links):
-        raise UserError(f"SAPIEN loaded links {sorted(poses)[:6]} but the URDF has {list(asset.links)[:6]}; "
+    poses = forward_kinematics(asset, values, T_root)
+    sapien_poses = renderer.link_poses()
+    if set(sapien_poses) != set(asset.links):
+        raise UserError(f"SAPIEN loaded links {sorted(sapien_poses)[:6]} but the URDF has {list(asset.links)[:6]}; "
                         "check the URDF for duplicate link names")
+    worst = max(np.abs(sapien_poses[k] - poses[k]).max() for k in poses)
+    if worst > POSE_AGREEMENT_TOL:
+        raise RuntimeError(f"SAPIEN's link poses differ from the URDF's kinematics by {worst:.2e}; "
+                           "this is a bug in sim_capture, please report it with the asset")
     return StateScene(name, qpos, T_root, poses, gt.group_meshes(link_meshes, poses, groups, moving))
 
 
@@ -162,12 +173,11 @@ def capture(cfg: CaptureConfig, renderer=None) -> Path:
 
     link_meshes = gt.link_meshes(asset)
     groups = gt.link_groups(asset, moving)
-    start = _pose_state(renderer, asset, "start", _qpos(renderer, states, "start"), np.eye(4),
-                        link_meshes, groups, moving)
+    start = _pose_state(renderer, asset, "start", states, np.eye(4), link_meshes, groups, moving)
     lo, hi = gt.whole_bounds(start.meshes)
     size = float(np.max(hi - lo))
     P = misalignment(cfg, (lo + hi) / 2, size)
-    end = _pose_state(renderer, asset, "end", _qpos(renderer, states, "end"), P, link_meshes, groups, moving)
+    end = _pose_state(renderer, asset, "end", states, P, link_meshes, groups, moving)
     for k, st in enumerate((start, end)):
         b_lo, b_hi = gt.whole_bounds(st.meshes)
         st.rig = make_rig(b_lo, b_hi, cfg.views, cfg.resolution, cfg.fov_deg, np.random.default_rng([cfg.seed, 2000 + k]))
