@@ -21,6 +21,7 @@ from scipy.spatial import cKDTree
 
 from .cameras import project
 from .capture_format import CaptureState
+from .masks import ViewReader
 
 NOT_SEEN = -2  # point outside the view or hidden behind the view's depth
 NO_MASK = -1  # point seen, but in no mask
@@ -96,7 +97,7 @@ class _Views:
 
 def build_proposals(state: CaptureState, points_world: np.ndarray, point_view: np.ndarray,
                     point_pixel: np.ndarray, colors: np.ndarray, mask_generator, seed: int = 0,
-                    config: ClusteringConfig | None = None, progress: bool = False) -> Proposals:
+                    config: ClusteringConfig | None = None, progress: bool = False, images=None) -> Proposals:
     """Cluster the per-view masks of one state into 3D proposals.
 
     points_world : (n, 3) the state's object points (world frame).
@@ -104,6 +105,7 @@ def build_proposals(state: CaptureState, points_world: np.ndarray, point_view: n
     point_pixel : (n,) int, its flattened pixel index in that view (row * W + col).
     colors : (n, 3) float in [0, 1] (or 0-255, detected).
     mask_generator : a masks.MaskGenerator.
+    images : optional views already in memory (see masks.ViewReader), else read from the files.
     """
     cfg = config or ClusteringConfig()
     P = np.asarray(points_world, dtype=np.float64)
@@ -116,7 +118,7 @@ def build_proposals(state: CaptureState, points_world: np.ndarray, point_view: n
     if colors.size and colors.max() > 1.5:
         colors = colors / 255.0
     t0 = time.perf_counter()
-    views = _segment_views(state, mask_generator, cfg, progress)
+    views = _segment_views(state, ViewReader(state, images), mask_generator, cfg, progress)
     t1 = time.perf_counter()
     rng = np.random.default_rng(seed)
     sub = np.sort(rng.choice(n, cfg.max_points, replace=False)) if n > cfg.max_points else np.arange(n)
@@ -135,7 +137,8 @@ def build_proposals(state: CaptureState, points_world: np.ndarray, point_view: n
     return props
 
 
-def _segment_views(state: CaptureState, gen, cfg: ClusteringConfig, progress: bool) -> _Views:
+def _segment_views(state: CaptureState, reader: ViewReader, gen, cfg: ClusteringConfig, progress: bool
+                   ) -> _Views:
     from tqdm import tqdm
 
     F = len(state.frames)
@@ -147,8 +150,8 @@ def _segment_views(state: CaptureState, gen, cfg: ClusteringConfig, progress: bo
     rows, cols = np.arange(s // 2, state.h, s), np.arange(s // 2, state.w, s)
     segs, depths, lsegs, counts = [], [], [], []
     for i in tqdm(index, desc=f"masks {state.name}", disable=not progress, leave=False):
-        depth = state.load_depth_m(i)
-        seg = np.asarray(gen(state.load_rgb(i), depth, state.K_cv, state.load_mask(i)), dtype=np.int32)
+        depth = reader.depth_m(i)
+        seg = np.asarray(gen(reader.rgb(i), depth, state.K_cv, reader.mask(i)), dtype=np.int32)
         if seg.shape != depth.shape:
             raise ValueError(f"mask generator returned {seg.shape} for a {depth.shape} view")
         seg = _compact(seg)

@@ -234,3 +234,23 @@ def get_mask_generator(name: str = "geometric", **opts) -> MaskGenerator:
         return GENERATORS[name](**opts)
     except TypeError as e:
         raise UserError(f"mask generator {name!r}: {e}; see iaao_twin.masks.{GENERATORS[name].__name__}") from e
+
+
+class ViewReader:
+    """rgb(i), depth_m(i), mask(i) of a state's views: from images already in memory when given (any
+    object with (V, H, W[, 3]) arrays .rgb, .depth_m and .mask or None, like gaussians.StateImages),
+    else read from the capture's files. Saves decoding every PNG once per stage."""
+
+    def __init__(self, state, images=None):
+        self.state, self.images = state, images
+
+    def rgb(self, i: int) -> np.ndarray:
+        return self.state.load_rgb(i) if self.images is None else self.images.rgb[i]
+
+    def depth_m(self, i: int) -> np.ndarray:
+        return self.state.load_depth_m(i) if self.images is None else self.images.depth_m[i]
+
+    def mask(self, i: int) -> np.ndarray | None:
+        if self.images is None:
+            return self.state.load_mask(i)
+        return None if self.images.mask is None else self.images.mask[i]

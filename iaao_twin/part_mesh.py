@@ -22,6 +22,7 @@ import numpy as np
 
 from .cameras import GL_TO_CV
 from .capture_format import Capture, CaptureState
+from .masks import ViewReader
 
 
 def import_open3d():
@@ -51,7 +52,7 @@ class PartMeshConfig:
 def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]],
                      T_start_from_end: dict[int, np.ndarray], voxel_size: float,
                      config: PartMeshConfig | None = None, progress: bool = False,
-                     timings: dict[str, float] | None = None) -> dict:
+                     timings: dict[str, float] | None = None, images: dict | None = None) -> dict:
     """TSDF-fuse each labelled part over both states.
 
     pixel_labels : {"start": [(H, W) int per start frame], "end": [... per end frame]}, part index per
@@ -59,6 +60,7 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
     T_start_from_end : {part: (4, 4)} maps part k's end-state world coordinates into the start-state world
         (rigid, or a similarity whose scale multiplies depth); parts missing here use start views only.
     voxel_size : metres.
+    images : optional {"start": ..., "end": ...} views already in memory (see masks.ViewReader).
     Returns {part: trimesh.Trimesh} in the start-state world frame, vertex colours set; parts that produce
     no surface are left out.
     """
@@ -76,7 +78,8 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
         if len(labels) != len(state.frames):
             raise ValueError(f"pixel_labels[{name!r}] has {len(labels)} images for {len(state.frames)} frames")
         poses = None if name == "start" else {k: np.asarray(T, float) for k, T in T_start_from_end.items()}
-        _integrate_state(state, labels, poses, volumes, voxel_size, cfg, progress)
+        reader = ViewReader(state, None if images is None else images.get(name))
+        _integrate_state(state, reader, labels, poses, volumes, voxel_size, cfg, progress)
     t1 = time.perf_counter()
     meshes = {}
     for k in sorted(volumes):
@@ -88,7 +91,8 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
     return meshes
 
 
-def _integrate_state(state: CaptureState, labels, poses, volumes, voxel_size, cfg, progress):
+def _integrate_state(state: CaptureState, reader: ViewReader, labels, poses, volumes, voxel_size, cfg,
+                     progress):
     """Integrate one state's views into the per-part volumes. poses None = start state (own poses)."""
     from tqdm import tqdm
 
@@ -109,8 +113,8 @@ def _integrate_state(state: CaptureState, labels, poses, volumes, voxel_size, cf
         parts = [k for k in parts if np.count_nonzero(lab == k) >= cfg.min_part_pixels]
         if not parts:
             continue
-        depth = state.load_depth_m(i)[np.ix_(rows, cols)]
-        color = o3d.geometry.Image(np.ascontiguousarray(state.load_rgb(i)[np.ix_(rows, cols)]))
+        depth = reader.depth_m(i)[np.ix_(rows, cols)]
+        color = o3d.geometry.Image(np.ascontiguousarray(reader.rgb(i)[np.ix_(rows, cols)]))
         T_world_cam_gl = state.frames[i].T_world_cam_gl
         for k in parts:
             T, scale = (T_world_cam_gl, 1.0) if poses is None else _moved_camera(poses[int(k)], T_world_cam_gl)
