@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from iaao_twin.errors import UserError
+from iaao_twin.fsutil import atomic_output_dir
 
 from .cache import asset_dir as _asset_dir
 from .cache import ensure_built
@@ -41,10 +42,15 @@ def _check_name(name: str) -> None:
         raise UserError(f"unknown scene '{name}'; choose one of: {', '.join(BUILDERS)}")
 
 
-def build_scene(name: str, out: Path) -> None:
-    """Write scene `name` into the existing empty folder `out` (no caching)."""
+def build_scene(name: str, out: Path | str, overwrite: bool = False) -> Path:
+    """Write scene `name` into the folder `out` (created; atomic; no caching) and return it.
+
+    Raises UserError for an unknown name, or for a non-empty `out` unless overwrite.
+    """
     _check_name(name)
-    write_asset(BUILDERS[name](), Path(out))
+    with atomic_output_dir(Path(out), overwrite) as tmp:
+        write_asset(BUILDERS[name](), tmp)
+    return Path(out).absolute()
 
 
 def get_scene(name: str, cache_dir: Path | str | None = None) -> SceneInfo:

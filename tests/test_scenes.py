@@ -312,3 +312,12 @@ def test_concurrent_builds_share_one_folder(tmp_path):
     assert all(p.returncode == 0 for p in procs)
     assert len(outs) == 1 and (Path(outs.pop()) / "mobility.urdf").is_file()
     assert len(list((tmp_path / "scenes").iterdir())) == 1  # no temporary folders left behind
+
+
+def test_build_scene_into_a_folder(tmp_path, infos):
+    out = scenes.build_scene("fridge", tmp_path / "fridge")
+    assert (out / "mobility.urdf").read_bytes() == (infos["fridge"].asset_dir / "mobility.urdf").read_bytes()
+    with pytest.raises(UserError, match="not empty"):
+        scenes.build_scene("fridge", out)
+    scenes.build_scene("oven", out, overwrite=True)
+    assert "Oven" in (out / "meta.json").read_text()
