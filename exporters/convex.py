@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-CACHE_VERSION = "2"
+CACHE_VERSION = "3"
 
 
 @dataclass(frozen=True)
@@ -89,16 +89,27 @@ def simplify(mesh: trimesh.Trimesh, target_faces: int) -> trimesh.Trimesh:
     return trimesh.Trimesh(np.asarray(om.vertices), np.asarray(om.triangles), process=True)
 
 
+def closed_pieces(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh] | None:
+    """The connected pieces when each one bounds a volume, else None.
+
+    Tries pieces after merging coincident vertices (files that store each face's own vertices), then
+    pieces on the file's own vertex indices (merging can glue touching boxes into a non-manifold piece).
+    """
+    merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
+    for source in (merged, trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)):
+        pieces = [trimesh.Trimesh(p.vertices, p.faces, process=True) for p in source.split(only_watertight=False)]
+        if pieces and all(p.is_watertight and p.is_volume for p in pieces):
+            return pieces
+    return None
+
+
 def union_of_volumes(mesh: trimesh.Trimesh) -> trimesh.Trimesh | None:
     """Exact boolean union (manifold3d) when every connected piece bounds a volume, else None.
 
     Overlapping closed pieces (an assembly of boxes) are not a valid CoACD input: it can crash on them.
     """
-    # split on the file's own vertex indices: merging coincident vertices first would glue touching
-    # pieces into one non-manifold piece
-    raw = trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)
-    pieces = [trimesh.Trimesh(p.vertices, p.faces, process=True) for p in raw.split(only_watertight=False)]
-    if len(pieces) < 2 or not all(p.is_watertight and p.is_volume for p in pieces):
+    pieces = closed_pieces(mesh)
+    if pieces is None or len(pieces) < 2:
         return None
     try:
         out = trimesh.boolean.union(pieces, engine="manifold")
@@ -148,16 +159,12 @@ def _decompose_uncached(vertices: np.ndarray, faces: np.ndarray, settings: Conve
 def convex_pieces(mesh: trimesh.Trimesh, max_hulls: int) -> list[np.ndarray] | None:
     """The pieces' vertices when the mesh is already a few closed convex pieces (an assembly of boxes),
     else None. Each returned piece is its own exact hull, so CoACD is not needed."""
-    pieces = mesh.split(only_watertight=False)
-    if max_hulls != -1 and len(pieces) > max_hulls:
+    pieces = closed_pieces(mesh)
+    if pieces is None or (max_hulls != -1 and len(pieces) > max_hulls):
         return None
-    out = []
-    for p in pieces:
-        p = trimesh.Trimesh(p.vertices, p.faces, process=True)
-        if not (p.is_watertight and p.is_volume) or p.volume < 0.999 * p.convex_hull.volume:
-            return None
-        out.append(np.asarray(p.vertices))
-    return out
+    if any(p.volume < 0.999 * p.convex_hull.volume for p in pieces):
+        return None
+    return [np.asarray(p.vertices) for p in pieces]
 
 
 def _hull_volume(points: np.ndarray) -> float:
