@@ -173,12 +173,19 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
     return PixelSamples(**{k: np.concatenate(v) for k, v in out.items()}), images
 
 
-def voxel_keys(points: np.ndarray, voxel: float) -> tuple[np.ndarray, np.ndarray]:
-    """Group (n, 3) points by voxel. Returns (inverse (n,) group index per point, first (k,) one member)."""
+def voxel_keys(points: np.ndarray, voxel: float, normals: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """Group (n, 3) points by voxel, and by normal direction when (n, 3) normals are given (one of six
+    buckets: the dominant axis and its sign), so the two faces of a plate thinner than a voxel stay apart.
+    Returns (inverse (n,) group index per point, first (k,) one member of each group)."""
     q = np.floor(points / voxel).astype(np.int64)
     q -= q.min(axis=0)
     dims = q.max(axis=0) + 1
     key = (q[:, 0] * dims[1] + q[:, 1]) * dims[2] + q[:, 2]
+    if normals is not None:
+        ax = np.argmax(np.abs(normals), axis=1)
+        sign = normals[np.arange(len(normals)), ax] > 0
+        key = key * 6 + ax * 2 + sign
     _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
     return inverse, first
 
@@ -190,7 +197,7 @@ def fuse(samples: PixelSamples, voxel: float, min_obs: int = 1) -> Gaussians:
     """
     if voxel <= 0:
         raise ValueError("voxel must be positive")
-    inv, _ = voxel_keys(samples.points.astype(np.float64), voxel)
+    inv, _ = voxel_keys(samples.points.astype(np.float64), voxel, samples.normals)
     k = int(inv.max()) + 1
     cnt = np.bincount(inv, minlength=k).astype(np.float64)
 

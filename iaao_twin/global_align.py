@@ -16,6 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
 
 
 @dataclass
@@ -41,16 +42,47 @@ def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
 
 
 def icp(src_pts, src_nrm, dst_pts, dst_nrm, init: np.ndarray, max_dist: float, iters: int = 30,
-        robust: bool = True) -> np.ndarray:
-    """Point-to-plane ICP (Tukey kernel) of (n, 3) src onto (m, 3) dst from `init`; returns (4, 4)."""
-    import open3d as o3d
+        min_cos: float = 0.3, tree: cKDTree | None = None, k: int = 4) -> np.ndarray:
+    """Point-to-plane ICP of (n, 3) src onto (m, 3) dst from `init`; returns (4, 4) src -> dst.
 
-    reg = o3d.pipelines.registration
-    est = reg.TransformationEstimationPointToPlane(reg.TukeyLoss(k=max_dist) if robust else reg.L2Loss())
-    r = reg.registration_icp(to_o3d(src_pts, src_nrm), to_o3d(dst_pts, dst_nrm), max_dist, init, est,
-                             reg.ICPConvergenceCriteria(max_iteration=iters, relative_fitness=1e-7,
-                                                        relative_rmse=1e-7))
-    return np.asarray(r.transformation)
+    Correspondences must agree in normal direction (cos > min_cos): the front face of a thin door must
+    not match its back face, which open3d's ICP cannot rule out. Each point takes the nearest of its k
+    nearest neighbours within max_dist with a compatible normal; residuals are weighted with a Tukey
+    kernel of width max_dist. Normals: (n, 3) / (m, 3) unit, facing the cameras.
+    """
+    T = np.asarray(init, dtype=float).copy()
+    tree = tree if tree is not None else cKDTree(dst_pts)
+    src_pts, src_nrm = np.asarray(src_pts, float), np.asarray(src_nrm, float)
+    k = min(k, len(dst_pts))
+    for _ in range(iters):
+        p = src_pts @ T[:3, :3].T + T[:3, 3]
+        n_src = src_nrm @ T[:3, :3].T
+        d, j = tree.query(p, k=k, distance_upper_bound=max_dist)
+        d, j = d.reshape(len(p), k), j.reshape(len(p), k)
+        ok = np.isfinite(d)
+        jj = np.where(ok, j, 0)
+        cos = np.einsum("nkc,nc->nk", dst_nrm[jj], n_src)
+        ok &= cos > min_cos
+        first = np.argmax(ok, axis=1)
+        has = ok[np.arange(len(p)), first]
+        if has.sum() < 6:
+            break
+        sel = np.flatnonzero(has)
+        q = dst_pts[jj[sel, first[sel]]]
+        nq = dst_nrm[jj[sel, first[sel]]]
+        ps = p[sel]
+        r = np.einsum("nc,nc->n", ps - q, nq)
+        w = np.clip(1 - (r / max_dist) ** 2, 0, None) ** 2  # Tukey biweight
+        A = np.concatenate([np.cross(ps, nq), nq], axis=1)
+        H = (A * w[:, None]).T @ A + 1e-9 * np.eye(6)
+        x = np.linalg.solve(H, -(A * w[:, None]).T @ r)
+        dT = np.eye(4)
+        dT[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
+        dT[:3, 3] = x[3:]
+        T = dT @ T
+        if np.linalg.norm(x) < 1e-6:
+            break
+    return T
 
 
 def fpfh_features(points: np.ndarray, normals: np.ndarray, voxel: float) -> np.ndarray:

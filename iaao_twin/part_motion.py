@@ -92,16 +92,17 @@ def rotation_angle_deg(T: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
 
 
-def inliers(S: np.ndarray, target: np.ndarray, T: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+def inliers(S: np.ndarray, target: np.ndarray, T: np.ndarray, tau: float, tree: cKDTree | None = None
+            ) -> tuple[np.ndarray, np.ndarray]:
     """Indices of (n, 3) S that land within tau of (m, 3) target after T, and of target within tau of T S."""
     TS = transform_points(T, S)
-    d, _ = cKDTree(target).query(TS, distance_upper_bound=tau)
+    d, _ = (tree or cKDTree(target)).query(TS, distance_upper_bound=tau)
     d2, _ = cKDTree(TS).query(target, distance_upper_bound=tau)
     return np.flatnonzero(np.isfinite(d)), np.flatnonzero(np.isfinite(d2))
 
 
 def best_motion(S: np.ndarray, S_n: np.ndarray, E: np.ndarray, E_n: np.ndarray, target: np.ndarray,
-                target_n: np.ndarray, voxel: float, seed: int = 0, max_points: int = 1500,
+                target_n: np.ndarray, voxel: float, seed: int = 0, max_points: int = 800,
                 tie: float = 0.03) -> MotionFit:
     """Best rigid motion of start cluster S (n, 3) onto the moved end points `target` (k, 3), using the
     end cluster E (m, 3) for starting poses. Normals (same shapes) are needed for point-to-plane ICP."""
@@ -115,12 +116,13 @@ def best_motion(S: np.ndarray, S_n: np.ndarray, E: np.ndarray, E_n: np.ndarray, 
     ei = rng.choice(len(E), min(max_points, len(E)), replace=False)
     inits.append(fpfh_ransac(Ss, Sn, E[ei], E_n[ei], max(voxel * 2, size / 50), seed=seed))
     tau = 2 * voxel
+    tree_t, tree_full = cKDTree(Tt), cKDTree(target)
     fits = []
     for T0 in inits:
-        T = icp(Ss, Sn, Tt, Tn, T0, max_dist=4 * coarse, iters=15)
-        T = icp(Ss, Sn, Tt, Tn, T, max_dist=coarse, iters=15)
-        T = icp(Ss, Sn, Tt, Tn, T, max_dist=2 * voxel, iters=15)
-        a, b = inliers(S, target, T, tau)
+        T = icp(Ss, Sn, Tt, Tn, T0, max_dist=4 * coarse, iters=10, tree=tree_t)
+        T = icp(Ss, Sn, Tt, Tn, T, max_dist=coarse, iters=8, tree=tree_t)
+        T = icp(Ss, Sn, Tt, Tn, T, max_dist=2 * voxel, iters=6, tree=tree_t)
+        a, b = inliers(S, target, T, tau, tree_full)
         fits.append(MotionFit(T, int(len(a) + len(b)), rotation_angle_deg(T)))
     top = max(f.score for f in fits)
     near = [f for f in fits if f.score >= (1 - tie) * top]
@@ -131,6 +133,7 @@ def refine_motion(P: np.ndarray, P_n: np.ndarray, Q: np.ndarray, Q_n: np.ndarray
                   voxel: float) -> np.ndarray:
     """Refine T with ICP of a part's start points P (n, 3) against the whole end cloud Q (m, 3) (start world),
     tightening the tolerance. Returns (4, 4)."""
+    tree = cKDTree(Q)
     for k in (3.0, 2.0, 1.0):
-        T = icp(P, P_n, Q, Q_n, T, max_dist=k * voxel, iters=30)
+        T = icp(P, P_n, Q, Q_n, T, max_dist=k * voxel, iters=30, tree=tree)
     return T

@@ -8,6 +8,7 @@ the 2D-3D refinement), 8 joint models, 9 part meshes, 10 kinematic tree. Never r
 from __future__ import annotations
 
 import importlib
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,7 +21,7 @@ from . import gaussians as gs
 from . import global_align, joint_fit, kinematic_tree, moving_parts, part_motion
 from .capture_format import Capture, load_capture
 from .errors import UserError
-from .fsutil import atomic_output_dir
+from .fsutil import atomic_output_dir, check_output_dir
 from .joints import Joint, transform_points
 from .twin_format import Part, Twin, save_twin
 
@@ -67,21 +68,40 @@ class ReconstructResult:
                 "global_motion": np.asarray(self.twin.global_motion).tolist(), "timings": self.timings}
 
 
+STAGES = ("load", "gaussians", "global_align", "moving_parts", "part_motion", "refine_2d3d",
+          "kinematic_tree", "joint_fit", "part_mesh", "write")
+
+
 class _Timer:
-    def __init__(self) -> None:
+    """Per-stage wall times, and one progress bar over the stages."""
+
+    def __init__(self, progress: bool) -> None:
         self.timings: dict[str, float] = {}
+        self.bar = None
+        if progress:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=len(STAGES), desc="reconstruct", unit="stage", file=sys.stderr)
 
     def __call__(self, name: str):
         timer = self
 
         class _T:
             def __enter__(self):
+                if timer.bar is not None:
+                    timer.bar.set_postfix_str(name)
                 self.t = time.perf_counter()
 
             def __exit__(self, *exc):
                 timer.timings[name] = round(timer.timings.get(name, 0.0) + time.perf_counter() - self.t, 3)
+                if timer.bar is not None and exc[0] is None:
+                    timer.bar.update(1)
 
         return _T()
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
 
 
 def _progress(cfg: ReconstructConfig, desc: str):
@@ -118,7 +138,7 @@ def _stage_gaussians(cap: Capture, cfg: ReconstructConfig) -> tuple[dict[str, St
     out = {}
     for name, (samples, images) in raw.items():
         g = gs.fuse(samples, voxel)
-        inv, _ = gs.voxel_keys(samples.points.astype(np.float64), voxel)
+        inv, _ = gs.voxel_keys(samples.points.astype(np.float64), voxel, samples.normals)
         out[name] = StateData(samples, images, g, inv)
     return out, voxel
 
@@ -127,7 +147,22 @@ def reconstruct(cfg: ReconstructConfig) -> ReconstructResult:
     """Run every stage on cfg.capture and write the twin folder cfg.out atomically."""
     if cfg.capture is None or cfg.out is None:
         raise UserError("reconstruct needs a capture folder and -o TWIN; see iaao-twin reconstruct --help")
-    timer = _Timer()
+    check_output_dir(Path(cfg.out), cfg.overwrite)  # fail before the work, not after
+    _quiet_open3d()
+    timer = _Timer(cfg.progress)
+    try:
+        return _run(cfg, timer)
+    finally:
+        timer.close()
+
+
+def _quiet_open3d() -> None:
+    import open3d as o3d
+
+    o3d.utility.set_verbosity_level(o3d.utility.VerbosityLevel.Error)
+
+
+def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     notes: list[str] = []
     with timer("load"):
         cap = load_capture(Path(cfg.capture))
@@ -172,7 +207,7 @@ def reconstruct(cfg: ReconstructConfig) -> ReconstructResult:
     twin = Twin(parts=[], joints=joints, global_motion=G, timings=timer.timings, notes=notes)
     with atomic_output_dir(Path(cfg.out), cfg.overwrite) as tmp:
         with timer("part_mesh"):
-            parts = _write_meshes(tmp, cap, data, lab_s, lab_e, motions, G, voxel, part_names, notes)
+            parts = _write_meshes(tmp, cap, data, lab_s, lab_e, motions, G, voxel, part_names, joints, notes)
         twin.parts = parts
         with timer("write"):
             gs.save_ply(tmp / "gaussians_start.ply", S)
@@ -227,3 +262,88 @@ def _fit_joints(P, Pn, lab_s, Q, lab_e, motions, parents, voxel, cfg, notes):
     if not joints:
         notes.append("no articulated part found: the object is one rigid body in both states")
     return joints, names
+
+
+def _pixel_labels(sd: StateData, labels: np.ndarray) -> list[np.ndarray]:
+    """(H, W) part index per pixel for every view of a state (-1 = none), from the Gaussians' labels."""
+    V, H, W = sd.images.depth_m.shape
+    out = [np.full(H * W, -1, dtype=np.int32) for _ in range(V)]
+    lab = labels[sd.pixel_to_gauss]
+    for v in range(V):
+        sel = sd.samples.view == v
+        out[v][sd.samples.pixel[sel]] = lab[sel]
+    return [o.reshape(H, W) for o in out]
+
+
+def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, lab_e, motions, G, voxel,
+                  names, joints, notes) -> list[Part]:
+    """parts/<id>.obj for every part (TSDF over both states via part_mesh; points -> Poisson otherwise)."""
+    (tmp / "parts").mkdir()
+    T_se = {k: np.linalg.inv(motions[k]) @ G for k in range(len(motions))}
+    pm = _optional("part_mesh")
+    meshes = {}
+    if pm is not None:
+        pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
+        meshes = pm.fuse_part_meshes(cap, pixel_labels, T_se, voxel)
+    else:
+        notes.append("part meshes: part_mesh module absent, Poisson surfaces of the fused points instead")
+    parts = []
+    for k, name in enumerate(names):
+        n_pts = int(np.sum(lab_s == k))
+        if k > 0 and n_pts == 0:
+            continue
+        m = meshes.get(k)
+        if m is None:
+            m = _poisson_mesh(data, lab_s, lab_e, k, T_se[k], voxel)
+            if pm is not None:
+                notes.append(f"{name}: TSDF gave no surface, Poisson surface of its points instead")
+        m.export(tmp / "parts" / f"{name}.obj")
+        label = "base" if k == 0 else next((j.label for j in joints if j.child == name), "rigid piece")
+        parts.append(Part(id=name, label=label, mesh=f"parts/{name}.obj", is_base=k == 0, n_points=n_pts))
+    return parts
+
+
+def _poisson_mesh(data, lab_s, lab_e, k, T_se, voxel):
+    """A surface through part k's Gaussians of both states (end ones carried back), open3d Poisson."""
+    import open3d as o3d
+    import trimesh
+
+    S, E = data["start"].g, data["end"].g
+    pts = np.concatenate([S.points[lab_s == k], transform_points(T_se, E.points[lab_e == k])])
+    nrm = np.concatenate([S.normals[lab_s == k], E.normals[lab_e == k] @ T_se[:3, :3].T])
+    col = np.concatenate([S.colors[lab_s == k], E.colors[lab_e == k]])
+    pc = global_align.to_o3d(pts, nrm)
+    pc.colors = o3d.utility.Vector3dVector(col)
+    mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=8)
+    dens = np.asarray(dens)
+    mesh.remove_vertices_by_mask(dens < np.quantile(dens, 0.05))
+    return trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles),
+                           vertex_colors=(np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).astype(np.uint8),
+                           process=False)
+
+
+def _write_summary_png(path, P, lab_s, Q, lab_e, joints, G, names, notes):
+    sp = _optional("summary_plot")
+    if sp is not None:
+        sp.write_summary(path, P, lab_s, Q, lab_e, joints, G, names)
+        return
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(10, 5))
+    for i, (pts, lab, title) in enumerate(((P, lab_s, "start"), (Q, lab_e, "end (in start frame)"))):
+        ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+        sel = np.random.default_rng(0).choice(len(pts), min(20000, len(pts)), replace=False)
+        ax.scatter(*pts[sel].T, c=lab[sel], cmap="tab10", vmin=0, vmax=9, s=0.5)
+        for j in joints:
+            o, d = j.origin, j.direction
+            ext = 0.5 * np.ptp(P, axis=0).max()
+            seg = np.stack([o - d * ext, o + d * ext])
+            ax.plot(*seg.T, color="k", lw=2)
+        ax.set_title(title)
+        ax.set_axis_off()
+    fig.suptitle("; ".join(f"{j.name}: {j.type} {j.label}" for j in joints) or "no articulated part")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

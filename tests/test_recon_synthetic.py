@@ -44,7 +44,7 @@ def cabinet_parts() -> tuple[dict[str, list[trimesh.Trimesh]], dict[str, np.ndar
 
 
 def cabinet_joints(door_rad: float, drawer_m: float) -> list[Joint]:
-    return [Joint("door", "revolute", "body", "door", [0.26, -0.3, 0.0], [0, 0, 1], 0.0, door_rad, (0, 2.0)),
+    return [Joint("door", "revolute", "body", "door", [0.26, -0.3, 0.0], [0, 0, -1], 0.0, door_rad, (0, 2.0)),
             Joint("drawer", "prismatic", "body", "drawer", [0, 0, 0], [1, 0, 0], 0.0, drawer_m, (0, 0.4))]
 
 
