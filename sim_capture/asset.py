@@ -107,7 +107,15 @@ def load_asset(root: Path) -> Asset:
 
 def _parse_urdf(urdf_path: Path):
     import yourdfpy  # parses URDF into plain dataclasses; no meshes loaded here
+    from lxml import etree
 
+    # yourdfpy silently recovers from broken XML; a truncated file must be refused instead.
+    try:
+        root = etree.parse(str(urdf_path)).getroot()
+    except etree.XMLSyntaxError as e:
+        raise UserError(f"{urdf_path} is not a valid URDF (XML error: {e}); fix or regenerate the file") from e
+    if root.tag != "robot":
+        raise UserError(f"{urdf_path} is not a valid URDF (root element <{root.tag}>, expected <robot>); fix the file")
     try:
         urdf = yourdfpy.URDF.load(str(urdf_path), build_scene_graph=False, load_meshes=False,
                                   build_collision_scene_graph=False, load_collision_meshes=False)

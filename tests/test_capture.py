@@ -20,6 +20,22 @@ from iaao_twin.joints import Joint, transform_points
 from sim_capture.capture import CaptureConfig, capture
 
 REAL_ASSET = "45940"  # storage unit: two revolute doors and a drawer
+# An asset made of URDF primitives only (box, cylinder, sphere), two of them on one link behind a revolute
+# joint whose origin is rotated, plus a helper-free continuous wheel.
+PRIMITIVES_URDF = """<?xml version="1.0"?>
+<robot name="prims">
+  <link name="base"><visual><origin xyz="0 0 0.25"/><geometry><box size="0.6 0.4 0.5"/></geometry></visual></link>
+  <link name="arm">
+    <visual><geometry><cylinder radius="0.1" length="0.3"/></geometry></visual>
+    <visual><origin xyz="0.25 0 0"/><geometry><sphere radius="0.08"/></geometry></visual>
+  </link>
+  <link name="wheel"><visual><geometry><cylinder radius="0.12" length="0.05"/></geometry></visual></link>
+  <joint name="hinge" type="revolute"><parent link="base"/><child link="arm"/>
+    <origin xyz="0 0 0.62" rpy="1.5708 0 0"/><axis xyz="0 0 1"/><limit lower="0" upper="1.5"/></joint>
+  <joint name="spin" type="continuous"><parent link="base"/><child link="wheel"/>
+    <origin xyz="0.33 0 0.25" rpy="0 1.5708 0"/><axis xyz="0 0 1"/></joint>
+</robot>
+"""
 
 
 def _capture(out: Path, source: str, **kw) -> Path:
@@ -44,7 +60,15 @@ def misaligned(tmp_path_factory) -> Path:
                     seed=3)
 
 
-@pytest.fixture(params=["cabinet", "real"])
+@pytest.fixture(scope="module")
+def primitives(tmp_path_factory) -> Path:
+    asset = tmp_path_factory.mktemp("asset") / "prims"
+    asset.mkdir()
+    (asset / "mobility.urdf").write_text(PRIMITIVES_URDF)
+    return _capture(tmp_path_factory.mktemp("cap") / "prims", str(asset))
+
+
+@pytest.fixture(params=["cabinet", "real", "primitives"])
 def any_capture(request) -> Path:
     return request.getfixturevalue(request.param)
 
