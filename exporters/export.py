@@ -26,7 +26,7 @@ from .urdf_writer import write_urdf
 @dataclass
 class ExportConfig:
     twin: Path | None = field(default=None, metadata={
-        "help": "twin folder (with twin.json); the export goes to TWIN/urdf/ and TWIN/mjcf/", "positional": True})
+        "help": "twin folder (with twin.json); the export goes to TWIN/urdf/ and TWIN/mjcf/", "cli": False})
     from_urdf: Path | None = field(default=None, metadata={
         "help": "instead of a twin: a PartNet-Mobility folder (mobility.urdf) to convert to MJCF (needs -o)"})
     output: Path | None = field(default=None, metadata={

@@ -1,0 +1,176 @@
+"""Export of a box-built twin: URDF/MJCF structure, round trip through yourdfpy, MuJoCo and SAPIEN,
+forward kinematics at the captured values, hull cache, mass properties."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+from lxml import etree
+
+from exporters.convex import ConvexSettings, merge_hulls, watertight_remesh
+from exporters.export import ExportConfig, export_twin
+from exporters.mass import inertial_from_hulls
+from iaao_twin.twin_format import load_twin
+from test_export_fixtures import write_box_twin
+
+CHEAP = dict(coacd_threshold=0.2, max_hulls=6, progress=False)
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory) -> Path:
+    twin = write_box_twin(tmp_path_factory.mktemp("box") / "twin")
+    export_twin(ExportConfig(twin=twin, **CHEAP))
+    return twin
+
+
+def _world_vertices_at(u, link: str, mesh_file: Path) -> np.ndarray:
+    T = u.get_transform(link, u.base_link)
+    v = trimesh.load(mesh_file, force="mesh", process=False).vertices
+    return v @ T[:3, :3].T + T[:3, 3]
+
+
+def test_urdf_round_trip_and_fk(exported, caplog):
+    import logging
+
+    import yourdfpy
+
+    twin = load_twin(exported)
+    with caplog.at_level(logging.WARNING):
+        u = yourdfpy.URDF.load(str(exported / "urdf" / "model.urdf"), build_scene_graph=True, load_meshes=True)
+        assert u.validate()
+    assert not [r for r in caplog.records if r.levelno >= logging.WARNING]
+    assert set(u.link_map) == {"base", "door", "drawer"}
+    for j in twin.joints:
+        uj = u.joint_map[j.name]
+        assert uj.type == j.type
+        # link frames are world-aligned, so the axis in the joint frame is the world direction
+        np.testing.assert_allclose(uj.axis, j.direction, atol=1e-9)
+        assert (uj.limit.lower, uj.limit.upper) == pytest.approx(j.limit)
+    for state in ("start", "end"):
+        u.update_cfg({j.name: getattr(j, f"value_{state}") for j in twin.joints})
+        for j in twin.joints:
+            got = _world_vertices_at(u, j.child, exported / "urdf" / "meshes" / "visual" / f"{j.child}_visual.obj")
+            start = trimesh.load(exported / twin.part(j.child).mesh, force="mesh", process=False).vertices
+            M = np.eye(4) if state == "start" else j.motion()
+            np.testing.assert_allclose(got, start @ M[:3, :3].T + M[:3, 3], atol=1e-9)
+
+
+def test_mjcf_structure(exported):
+    root = etree.parse(str(exported / "mjcf" / "model.xml")).getroot()
+    assert root[0].tag == "compiler"  # compiler, options, defaults, assets first (Menagerie order)
+    tags = [el.tag for el in root]
+    assert tags.index("default") < tags.index("asset") < tags.index("worldbody")
+    excludes = {(e.get("body1"), e.get("body2")) for e in root.iter("exclude")}
+    assert {("base", "door"), ("base", "drawer")} <= excludes
+    hulls = [g.get("name") for g in root.iter("geom") if g.get("class") == "collision"]
+    assert "door_c0" in hulls and all(h.split("_c")[0] in {"base", "door", "drawer"} for h in hulls)
+    assert len(list(root.iter("position"))) == 2
+    keys = {k.get("name"): [float(x) for x in k.get("qpos").split()] for k in root.iter("key")}
+    assert keys == {"start": [0.0, 0.05], "end": [0.9, 0.25]}
+    scene = etree.parse(str(exported / "mjcf" / "scene.xml")).getroot()
+    assert scene.find("include").get("file") == "model.xml"
+
+
+def test_mujoco_loads_and_matches_twin(exported):
+    import mujoco
+
+    twin = load_twin(exported)
+    m = mujoco.MjModel.from_xml_path(str(exported / "mjcf" / "model.xml"))
+    mujoco.MjModel.from_xml_path(str(exported / "mjcf" / "scene.xml"))
+    vis = [g for g in range(m.ngeom) if m.geom_group[g] == 2]
+    col = [g for g in range(m.ngeom) if m.geom_group[g] == 3]
+    assert vis and col
+    assert all(m.geom_contype[g] == 0 and m.geom_conaffinity[g] == 0 for g in vis)
+    assert m.nu == 2 and all(m.actuator_gainprm[a, 0] > 0 for a in range(m.nu))
+    door = twin.joints[0]
+    j = m.joint("door_hinge")
+    np.testing.assert_allclose(m.jnt_range[j.id], door.limit)
+    # geometry, not body poses: MuJoCo moves each mesh's origin to its centre of mass
+    d = mujoco.MjData(m)
+    mujoco.mj_resetDataKeyframe(m, d, 1)  # "end"
+    mujoco.mj_forward(m, d)
+    g = m.geom("door_visual_0").id
+    mesh_id = m.geom_dataid[g]
+    adr, n = m.mesh_vertadr[mesh_id], m.mesh_vertnum[mesh_id]
+    local = m.mesh_vert[adr:adr + n]
+    world = local @ d.geom_xmat[g].reshape(3, 3).T + d.geom_xpos[g]
+    start = trimesh.load(exported / "parts" / "door.obj", force="mesh").vertices
+    M = door.motion()
+    expected = start @ M[:3, :3].T + M[:3, 3]
+    assert np.allclose(np.sort(world, axis=0), np.sort(expected, axis=0), atol=1e-6)
+
+
+def test_sapien_loads_urdf(exported):
+    os.environ.setdefault("VK_ICD_FILENAMES", "/usr/share/vulkan/icd.d/lvp_icd.json")
+    sapien = pytest.importorskip("sapien")
+    scene = sapien.Scene()
+    loader = scene.create_urdf_loader()
+    loader.fix_root_link = True
+    robot = loader.load(str(exported / "urdf" / "model.urdf"))
+    assert robot is not None
+    active = robot.get_active_joints()
+    assert sorted(j.name for j in active) == ["door_hinge", "drawer_slide"]
+    types = {j.name: j.type for j in active}
+    assert types["door_hinge"].startswith("revolute") and types["drawer_slide"] == "prismatic"
+    limits = {j.name: np.asarray(j.limits).ravel() for j in active}
+    np.testing.assert_allclose(limits["drawer_slide"], [0.0, 0.35], atol=1e-6)
+    # SAPIEN's kinematics at the end values reproduce the twin's end pose of each part
+    twin = load_twin(exported)
+    values = {j.name: j.value_end for j in twin.joints}
+    robot.set_qpos(np.array([values[j.name] for j in active]))
+    links = {lk.name: lk for lk in robot.get_links()}
+    for j in twin.joints:
+        T = links[j.child].entity_pose.to_transformation_matrix()
+        start = np.eye(4)
+        start[:3, 3] = j.origin
+        np.testing.assert_allclose(T, j.motion() @ start, atol=1e-5)
+
+
+def test_no_actuators_and_cache(tmp_path):
+    import mujoco
+
+    twin = write_box_twin(tmp_path / "twin")
+    export_twin(ExportConfig(twin=twin, **CHEAP))  # warms the cache (or hits it from the module fixture)
+    t0 = time.perf_counter()
+    r = export_twin(ExportConfig(twin=twin, actuators=False, overwrite=True, **CHEAP))
+    cached_s = time.perf_counter() - t0
+    assert r.n_cached == 3 and cached_s < 10
+    assert mujoco.MjModel.from_xml_path(str(twin / "mjcf" / "model.xml")).nu == 0
+
+
+def test_merge_hulls_reduces_and_covers():
+    rng = np.random.default_rng(0)
+    hulls = [rng.normal(size=(20, 3)) * 0.1 + rng.uniform(-1, 1, 3) for _ in range(9)]
+    merged = merge_hulls(hulls, 4)
+    assert len(merged) == 4
+    allpts = np.vstack(hulls)
+    inside = np.zeros(len(allpts), bool)
+    for h in merged:
+        inside |= trimesh.convex.convex_hull(h).contains(allpts) | np.isin(allpts, h).all(axis=1)
+    assert inside.mean() > 0.95  # every input point ends up in (or on) a merged hull
+
+
+def test_watertight_remesh_of_open_mesh():
+    open_box = trimesh.creation.box(extents=[0.4, 0.3, 0.2])
+    open_box.update_faces(np.arange(len(open_box.faces)) != 0)  # drop a triangle: no longer closed
+    assert not open_box.is_watertight
+    closed = watertight_remesh(open_box, ConvexSettings().voxel_resolution)
+    assert closed.is_watertight
+    pitch = 0.4 / ConvexSettings().voxel_resolution
+    assert np.all(np.abs(closed.bounds - open_box.bounds) < 1.5 * pitch)
+
+
+def test_mass_of_a_box():
+    b = trimesh.creation.box(extents=[0.2, 0.4, 0.6])
+    b.apply_translation([1.0, 0.0, 0.0])
+    inert = inertial_from_hulls([b], density=500.0)
+    m = 500.0 * 0.2 * 0.4 * 0.6
+    assert inert.mass == pytest.approx(m)
+    np.testing.assert_allclose(inert.com, [1.0, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(np.diag(inert.inertia), m / 12 * np.array([0.16 + 0.36, 0.04 + 0.36, 0.04 + 0.16]),
+                               rtol=1e-6)
