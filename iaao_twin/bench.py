@@ -283,27 +283,18 @@ def _collect_outputs(rec: dict[str, Any], twin: Path) -> None:
     rec["mjcf"] = str(mjcf) if mjcf.is_file() else None
 
 
-def _find(d: Any, names: tuple[str, ...]) -> Any:
-    """First value under any of `names` in nested dicts (depth-first)."""
-    if isinstance(d, dict):
-        for k, v in d.items():
-            if k in names and not isinstance(v, (dict, list)):
-                return v
-        for v in d.values():
-            found = _find(v, names)
-            if found is not None:
-                return found
-    return None
-
-
 def verify_summary(v: Any) -> dict[str, Any] | None:
-    """The few figures of verify.json the tables show: overall pass, closed-loop depth error, mask IoU."""
+    """The figures of verify.json the tables show: overall pass, pass per check, and per state the
+    closed-loop depth mean absolute error (mm, capture depth is in metres) and mask IoU."""
     if not isinstance(v, dict):
         return None
-    passed = v.get("passed", v.get("pass", v.get("ok")))
-    depth = _find(v.get("closed_loop", v), ("mean_abs_depth_error_mm", "depth_error_mm", "mean_abs_depth_mm"))
-    iou = _find(v.get("closed_loop", v), ("mask_iou", "iou"))
-    return {"passed": passed, "depth_error_mm": depth, "mask_iou": iou}
+    checks = {k: c.get("pass") for k, c in v.items() if isinstance(c, dict) and "pass" in c}
+    states = (v.get("closed_loop") or {}).get("states") or {}
+    depth = {s: 1000 * st["depth_mae"] for s, st in states.items() if isinstance(st.get("depth_mae"), (int, float))}
+    iou = {s: st["mask_iou"] for s, st in states.items() if isinstance(st.get("mask_iou"), (int, float))}
+    return {"passed": v.get("pass"), "checks": checks, "depth_mae_mm": depth, "mask_iou": iou,
+            "depth_error_mm": max(depth.values()) if depth else None,
+            "mask_iou_min": min(iou.values()) if iou else None}
 
 
 # ---------------------------------------------------------------- the whole suite
@@ -478,9 +469,15 @@ def timing_table(runs: list[dict[str, Any]]) -> str:
         v = r.get("verify") or {}
         rss = r.get("peak_rss_mb")
         rows.append([r["run_id"], *cells, sec(r.get("seconds")), None if rss is None else f"{rss:.0f}",
-                     v.get("passed"), v.get("depth_error_mm"), v.get("mask_iou")])
+                     v.get("passed"), _per_state(v.get("depth_mae_mm")), _per_state(v.get("mask_iou"))])
     return markdown_table(["Run", *[f"{s} s" for s in STAGES], "total s", "peak RSS MB", "verify",
-                           "closed-loop depth err mm", "mask IoU"], rows)
+                           "closed-loop depth MAE mm (start / end)", "mask IoU (start / end)"], rows)
+
+
+def _per_state(d: dict[str, float] | None) -> str | None:
+    if not d:
+        return None
+    return " / ".join(f"{d[s]:.3f}" for s in ("start", "end") if s in d)
 
 
 def failures_table(runs: list[dict[str, Any]]) -> str:

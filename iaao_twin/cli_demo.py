@@ -81,8 +81,12 @@ def report(out: Path, result: dict[str, Any], times: dict[str, float]) -> str:
     lines = [text_table(["joint", "type", "axis err deg", "axis pos x0.1", "motion err", "", "CD-m"], rows), "",
              "  ".join(f"{LABELS[k]} {s[k]:.3f}" for k in ("cd_s", "cd_m", "cd_w") if s[k] is not None)]
     if v:
-        lines.append(f"closed loop (MuJoCo vs capture): depth error {_num(v['depth_error_mm'])} mm, "
-                     f"mask IoU {_num(v['mask_iou'])}, verify {'pass' if v['passed'] else 'FAIL'}")
+        for st in ("start", "end"):
+            if st in v["depth_mae_mm"]:
+                lines.append(f"closed loop (MuJoCo vs capture), {st:5s}: depth error {v['depth_mae_mm'][st]:.2f} mm, "
+                             f"mask IoU {_num(v['mask_iou'].get(st))}")
+        failed = [k for k, ok in v["checks"].items() if not ok]
+        lines.append(f"verify: {'pass' if v['passed'] else 'FAIL'}" + (f" ({', '.join(failed)} failed)" if failed else ""))
     lines += ["", text_table(["stage", "seconds"], [[k, f"{t:.1f}"] for k, t in times.items()]
                              + [["total", f"{sum(times.values()):.1f}"]]), ""]
     for what, p in (("URDF", twin / "urdf" / "model.urdf"), ("MJCF", twin / "mjcf" / "model.xml"),

@@ -9,7 +9,7 @@ import pytest
 
 from iaao_twin import cli
 from iaao_twin.bench import (PAPER_RESULTS, BenchConfig, BenchItem, _ensure_capture, capture_key, load_paper_results,
-                             plan, results_markdown, write_report)
+                             plan, results_markdown, verify_summary, write_report)
 from iaao_twin.errors import UserError
 
 
@@ -61,6 +61,18 @@ def test_cached_capture_is_reused(tmp_path):
     assert rec["cached"] and rec["rc"] == 0 and rec["seconds"] == 0.0
 
 
+VERIFY_JSON = {"pass": False, "load": {"pass": True}, "sweep": {"pass": False},
+               "closed_loop": {"pass": True, "states": {"start": {"depth_mae": 0.0015, "mask_iou": 0.98},
+                                                        "end": {"depth_mae": 0.0021, "mask_iou": 0.97}}}}
+
+
+def test_verify_summary():
+    v = verify_summary(VERIFY_JSON)
+    assert v["passed"] is False and v["checks"] == {"load": True, "sweep": False, "closed_loop": True}
+    assert v["depth_mae_mm"] == pytest.approx({"start": 1.5, "end": 2.1}) and v["mask_iou_min"] == 0.97
+    assert verify_summary(None) is None
+
+
 def _fake_run(obj, seed, axis, ok=True):
     m = {"axis_ang": axis, "axis_pos": 0.01, "part_motion": 0.2, "cd_s": 1.0, "cd_m": 0.5, "cd_w": 0.8,
          "n_gt_moving": 1, "n_pred": 1, "n_matched": 1, "n_missing": 0, "n_extra": 0}
@@ -73,7 +85,7 @@ def _fake_run(obj, seed, axis, ok=True):
             "stages": {"capture": {"seconds": 3.0, "cached": False, "rc": 0},
                        "reconstruct": {"seconds": 10.0, "rc": 0 if ok else 1, "error": None if ok else "error: boom",
                                        "log": "x.log"}},
-            "seconds": 13.0, "peak_rss_mb": 900.0, "verify": {"passed": True, "depth_error_mm": 1.5, "mask_iou": 0.98}}
+            "seconds": 13.0, "peak_rss_mb": 900.0, "verify": verify_summary(VERIFY_JSON)}
 
 
 def test_report_lays_out_ours_beside_the_paper(tmp_path):
@@ -90,6 +102,7 @@ def test_report_lays_out_ours_beside_the_paper(tmp_path):
     assert "Axis Ang IAAO†" in md and "| 0.050 |" in md  # the paper's Laptop number beside ours
     assert "reported by the IAAO paper" in md and "on its own renders" in md
     assert "| cabinet-clean-s0 | reconstruct | error: boom |" in md
+    assert "| FAIL | 1.500 / 2.100 | 0.980 / 0.970 |" in md  # verify figures per state
     write_report(results, tmp_path, PAPER_RESULTS)
     for f in ("results.md", "results.json", "metrics.png", "times.png"):
         assert (tmp_path / f).stat().st_size > 100, f
@@ -113,10 +126,10 @@ def test_failing_objects_are_reported_and_do_not_stop_the_suite(tmp_path, capsys
     assert "--overwrite" in capsys.readouterr().err
 
 
-@pytest.mark.slow
 STAGE_MODULES = ("iaao_twin.reconstruct", "iaao_twin.cli_reconstruct", "exporters.cli_export", "exporters.cli_verify")
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(any(importlib.util.find_spec(m) is None for m in STAGE_MODULES),
                     reason="the reconstruct / export / verify commands are not written yet")
 def test_small_bench_end_to_end(tmp_path, monkeypatch):
@@ -136,3 +149,12 @@ def test_small_bench_end_to_end(tmp_path, monkeypatch):
     assert "| cabinet | clean | 1/1 |" in md and "## Time and memory per stage" in md
     assert (out / "metrics.png").is_file() and (out / "times.png").is_file()
     assert list((out / "captures").iterdir())  # the capture sits in the cache
+    # the ground-truth twin of the same capture scores ~0 everywhere: evaluate end to end on real GT files
+    from iaao_twin.evaluate import evaluate
+    from iaao_twin.gt_twin import write_gt_twin
+
+    write_gt_twin(Path(run["capture"]), tmp_path / "gt_twin")
+    s = evaluate(tmp_path / "gt_twin", Path(run["capture"]) / "gt")["summary"]
+    assert (s["n_matched"], s["n_missing"], s["n_extra"]) == (2, 0, 0)
+    for k in ("axis_ang", "axis_pos", "part_motion", "cd_s", "cd_m", "cd_w"):
+        assert s[k] == pytest.approx(0.0, abs=1e-6), k
