@@ -280,3 +280,28 @@ def test_depth_noise_is_realistic(tmp_path, cabinet):
     err_mm_phys = np.abs(d1 - d0)[both] * meta["metres_per_unit"] * 1000
     z_m = d0[both] * meta["metres_per_unit"]
     assert 0.3 < np.median(err_mm_phys / (3.0 * z_m**2)) < 2.0  # sigma grows with z^2
+
+
+def test_cli_records_every_option(tmp_path, capsys):
+    from iaao_twin import cli
+
+    out = tmp_path / "c"
+    code = cli.main(["capture", "cabinet", "-o", str(out), "--views", "3", "--resolution", "48", "--fov", "50",
+                     "--seed", "5", "--joints", "joint_1", "--state", "joint_1=0.02:0.2", "--misalign",
+                     "--depth-noise", "1.5", "--object-size", "0.6"])
+    assert code == 0
+    text = capsys.readouterr().out
+    assert "Captured" in text and "joint_1" in text and len(text.strip().splitlines()) == 1
+    meta = read_json(out / "capture.json")
+    o = meta["options"]
+    assert (o["views"], o["resolution"], o["fov_deg"], o["seed"]) == (3, 48, 50.0, 5)
+    assert o["joints"] == ["joint_1"] and o["states"] == {"joint_1": [0.02, 0.2]}
+    assert o["misalign_deg"] == 30.0 and o["depth_noise_mm"] == 1.5 and o["object_size_m"] == 0.6
+    assert meta["states"]["joint_1"] == {"start": 0.02, "end": 0.2, "moving": True}
+    assert meta["states"]["joint_0"]["moving"] is False
+    gt = read_json(out / "gt" / "gt.json")
+    assert [j["moving"] for j in gt["joints"]] == [False, True]
+    assert gt["joints"][1]["mesh_start"] == "meshes/start_dynamic_0.ply"
+    # --overwrite replaces the folder
+    assert cli.main(["capture", "cabinet", "-o", str(out), "--views", "2", "--resolution", "32", "--overwrite"]) == 0
+    assert read_json(out / "capture.json")["options"]["views"] == 2
