@@ -34,7 +34,7 @@ class AssociationConfig:
     position_scale: float = 0.1  # metres: the position similarity is exp(-distance / scale)
     extent_floor: float = 0.01  # metres added to extents so thin proposals compare sanely
     min_score: float = 0.5  # pairs scoring lower stay unmatched
-    fpfh_points: int = 2000  # subsample per proposal for FPFH
+    fpfh_points: int = 1000  # subsample per proposal for FPFH
 
 
 def associate(props_start: Proposals, pts_start: np.ndarray, props_end: Proposals, pts_end: np.ndarray,
@@ -95,24 +95,29 @@ def shape_similarity(e_a: np.ndarray, e_b: np.ndarray, floor: float = 0.01) -> n
     return np.mean(np.minimum(a, b) / np.maximum(a, b), axis=-1)
 
 
-def fpfh_means(props: Proposals, pts: np.ndarray, max_points: int = 2000, seed: int = 0) -> np.ndarray:
+def fpfh_means(props: Proposals, pts: np.ndarray, max_points: int = 1000, seed: int = 0) -> np.ndarray:
     """(k, 33) mean FPFH histogram (normalised to sum 1) of each proposal's points."""
     o3d = import_open3d()
     rng = np.random.default_rng(seed)
     out = np.zeros((props.n, 33))
     pts = np.asarray(pts, float)
+    labels = np.asarray(props.labels)
+    idx = np.flatnonzero(labels >= 0)
+    order = idx[np.argsort(labels[idx], kind="stable")]
+    starts = np.searchsorted(labels[order], np.arange(props.n + 1))
     for q in range(props.n):
-        P = pts[props.labels == q]
-        if len(P) < 10:
+        members = order[starts[q]:starts[q + 1]]
+        if len(members) < 10:
             continue
-        if len(P) > max_points:
-            P = P[rng.choice(len(P), max_points, replace=False)]
+        if len(members) > max_points:
+            members = rng.choice(members, max_points, replace=False)
+        P = pts[members]
         # scale-free radii: a fixed fraction of the proposal's size, so a part compares with itself
         size = float(np.linalg.norm(P.max(0) - P.min(0)))
         pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
-        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1 * size, max_nn=30))
+        pc.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=0.1 * size, max_nn=20))
         f = o3d.pipelines.registration.compute_fpfh_feature(
-            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=0.25 * size, max_nn=100))
+            pc, o3d.geometry.KDTreeSearchParamHybrid(radius=0.25 * size, max_nn=50))
         h = np.asarray(f.data).mean(axis=1)
         out[q] = h / max(h.sum(), 1e-12)
     return out

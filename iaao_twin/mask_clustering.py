@@ -4,8 +4,9 @@ Every 2D mask of every view is a graph node, represented by the 3D points (a sub
 point cloud) that fall inside it where that view sees them (projection + depth test). Two nodes are joined
 when their view consensus rate is high: of the frames that observe both (see a good part of each node's
 points), the fraction in which both fall inside one single mask. Clustering is iterative: first only pairs
-seen by many frames may merge (reliable evidence), then the observer threshold drops step by step; merged
-nodes take the union of their points and their statistics are recomputed. Final clusters are 3D proposals;
+seen by many frames and fully consistent may merge (reliable evidence), then the observer and consensus
+thresholds drop step by step; merged nodes take the union of their points and their statistics are
+recomputed. Final clusters are 3D proposals;
 each point takes the proposal most of its masks belong to, so labels agree across views.
 """
 
@@ -36,8 +37,11 @@ class ClusteringConfig:
     depth_tol_abs: float = 0.005  # ... or this many metres of the view's depth
     visible_ratio: float = 0.3  # a frame observes a node when it sees this fraction of its points
     contained_ratio: float = 0.8  # a mask contains a node when it holds this fraction of its seen points
-    consensus: float = 0.9  # view consensus rate needed to join two nodes
-    observer_percentiles: tuple[float, ...] = (95, 85, 75, 65, 50, 35, 20, 0)
+    # the iterations: (percentile of the pairs' observer counts a pair needs, consensus rate it needs).
+    # Well-observed, fully consistent pairs merge first; the last steps accept majority consensus, since
+    # geometric masks split a part in some views that keep it whole in others (a closed door).
+    schedule: tuple[tuple[float, float], ...] = (
+        (95, 0.9), (85, 0.9), (75, 0.9), (60, 0.9), (45, 0.85), (30, 0.8), (15, 0.75), (0, 0.7), (0, 0.6))
     min_observers: int = 2  # never join on the evidence of fewer frames than this
     min_mask_points: int = 8  # masks holding fewer graph points are ignored
     min_proposal_points: int = 30  # final clusters with fewer graph points are dropped
@@ -126,9 +130,10 @@ def build_proposals(state: CaptureState, points_world: np.ndarray, point_view: n
     members, node_points = _cluster(M, views, cfg)
     mask_prop, n_prop = _proposals_from_clusters(members, node_points, views, cfg)
     sub_labels = _vote_labels(M, mask_prop)
-    labels = _spread_labels(P, sub, sub_labels)
+    own = _own_mask_labels(views, mask_prop, point_view, point_pixel, state.w)
+    labels = _spread_labels(P, own, sub, sub_labels)
     t2 = time.perf_counter()
-    props = _describe(P, colors, labels, n_prop)
+    props = _describe(P, colors, labels, n_prop, seed)
     props.views = views.index
     props.view_segments = views.segments
     props.segment_proposal = [mask_prop[views.mask_offset[j]:views.mask_offset[j + 1]]
@@ -164,11 +169,17 @@ def _segment_views(state: CaptureState, reader: ViewReader, gen, cfg: Clustering
 
 
 def _compact(seg: np.ndarray) -> np.ndarray:
-    """Renumber segment ids to 0..k-1 (generators may return any non-negative ids)."""
-    ids, inv = np.unique(seg, return_inverse=True)
-    if ids.size and ids[0] < 0:
-        inv = inv - 1
-    return inv.reshape(seg.shape).astype(np.int32)
+    """Renumber segment ids to 0..k-1, -1 stays (generators may return any non-negative ids).
+
+    A lookup table over the id range: O(pixels), unlike np.unique's sort."""
+    seg = np.asarray(seg)
+    ok = seg >= 0
+    if not ok.any():
+        return np.full(seg.shape, -1, dtype=np.int32)
+    present = np.bincount(seg[ok].ravel()) > 0
+    lut = np.full(len(present) + 1, -1, dtype=np.int32)
+    lut[:-1][present] = np.arange(int(present.sum()), dtype=np.int32)
+    return lut[np.where(ok, seg, len(present))]
 
 
 def _point_masks(state, views: _Views, P, pview, ppix, cfg) -> np.ndarray:
@@ -216,15 +227,15 @@ def _cluster(M: np.ndarray, views: _Views, cfg: ClusteringConfig):
     A = A_mask[keep]
     seen = (M != NOT_SEEN).astype(np.float32)
     thresholds, stats = None, None
-    for pct in cfg.observer_percentiles:
+    for pct, consensus in cfg.schedule:
         if stats is None:  # recomputed only after a merge
             stats = _pair_consensus(A, A_mask, seen, frame_of_mask, len(views.index), cfg)
         pairs, n_obs, rate = stats
         if thresholds is None:
             base = n_obs if len(n_obs) else np.array([cfg.min_observers])
             thresholds = {q: max(cfg.min_observers, float(np.percentile(base, q)))
-                          for q in cfg.observer_percentiles}
-        join = (n_obs >= thresholds[pct]) & (rate >= cfg.consensus)
+                          for q, _ in cfg.schedule}
+        join = (n_obs >= thresholds[pct]) & (rate >= consensus)
         if not join.any():
             continue
         k = A.shape[0]
@@ -302,39 +313,65 @@ def _vote_labels(M: np.ndarray, mask_prop: np.ndarray) -> np.ndarray:
     return out
 
 
-def _spread_labels(P: np.ndarray, sub: np.ndarray, sub_labels: np.ndarray) -> np.ndarray:
-    """(n,) labels for all points: graph points keep theirs, the rest take their nearest labelled graph
-    point's within a few point spacings (farther ones stay -1)."""
-    labels = np.full(len(P), -1, dtype=np.int64)
-    labels[sub] = sub_labels
-    src = sub[sub_labels >= 0]
-    if len(src) == 0:
+def _own_mask_labels(views: _Views, mask_prop, point_view, point_pixel, W) -> np.ndarray:
+    """(n,) proposal of the mask each point was seen in by its own view (-1 = view unused / no proposal).
+
+    This is what makes labels agree with the per-view proposal images."""
+    out = np.full(len(point_view), -1, dtype=np.int64)
+    lut = np.full(max(int(point_view.max(initial=-1)), max(views.index)) + 2, -1, dtype=np.int64)
+    lut[views.index] = np.arange(len(views.index))
+    jv = lut[point_view]  # point_view -1 hits the last entry, -1
+    sel = np.flatnonzero(jv >= 0)
+    if len(sel) == 0:
+        return out
+    v, u = np.divmod(point_pixel[sel], W)
+    seg = np.stack(views.segments)[jv[sel], v, u].astype(np.int64)
+    ok = seg >= 0
+    out[sel[ok]] = mask_prop[seg[ok] + views.mask_offset[jv[sel[ok]]]]
+    return out
+
+
+def _spread_labels(P: np.ndarray, own: np.ndarray, sub: np.ndarray, sub_labels: np.ndarray) -> np.ndarray:
+    """(n,) labels for all points: the own-view mask's proposal where there is one, else the graph
+    point's vote, else the nearest labelled graph point's within a few point spacings (or -1)."""
+    labels = own.copy()
+    fill = labels[sub] < 0
+    labels[sub[fill]] = sub_labels[fill]
+    src = sub[labels[sub] >= 0]
+    rest = np.flatnonzero(labels < 0)
+    if len(src) == 0 or len(rest) == 0:
         return labels
-    tree = cKDTree(P[src])
     spacing = np.median(cKDTree(P[sub]).query(P[sub], k=2)[0][:, 1]) if len(sub) > 1 else 0.0
-    rest = labels < 0
-    d, nn = tree.query(P[rest], k=1, distance_upper_bound=max(4.0 * spacing, 1e-9))
+    d, nn = cKDTree(P[src]).query(P[rest], k=1, distance_upper_bound=max(4.0 * spacing, 1e-9), workers=-1)
     got = np.isfinite(d)
-    idx = np.flatnonzero(rest)
-    labels[idx[got]] = labels[src[nn[got]]]
+    labels[rest[got]] = labels[src[nn[got]]]
     return labels
 
 
-def _describe(P, colors, labels, k) -> Proposals:
-    cent = np.zeros((k, 3))
-    col = np.zeros((k, 3))
-    hist = np.zeros((k, 24))
+def _describe(P, colors, labels, k, seed=0, max_points=200_000) -> Proposals:
+    """Per-proposal statistics. Counts use every point; the rest a seeded subsample of at most
+    max_points labelled points (n may be millions; means and percentiles of that many are stable)."""
+    ok = np.flatnonzero(labels >= 0)
+    counts = np.bincount(labels[ok], minlength=k)[:k] if k else np.zeros(0, np.int64)
+    rng = np.random.default_rng(seed)
+    if len(ok) > max_points:
+        ok = np.sort(rng.choice(ok, max_points, replace=False))
+    lab, Ps, Cs = labels[ok], P[ok], colors[ok]
+    n_sub = np.bincount(lab, minlength=k)[:k]
+    denom = np.maximum(n_sub, 1)[:, None]
+    cent = np.stack([np.bincount(lab, Ps[:, a], minlength=k)[:k] for a in range(3)], 1) / denom
+    col = np.stack([np.bincount(lab, Cs[:, a], minlength=k)[:k] for a in range(3)], 1) / denom
+    bins = np.clip((Cs * 8).astype(np.int64), 0, 7)
+    hist = np.concatenate([np.bincount(lab * 8 + bins[:, ch], minlength=8 * k)[: 8 * k].reshape(k, 8)
+                           for ch in range(3)], axis=1) / denom
+    order = np.argsort(lab, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(n_sub)])
     ext = np.zeros((k, 3))
-    counts = np.bincount(labels[labels >= 0], minlength=k)[:k] if k else np.zeros(0, int)
     for q in range(k):
-        pts, c = P[labels == q], colors[labels == q]
-        if len(pts) == 0:
-            continue
-        cent[q], col[q] = pts.mean(0), c.mean(0)
-        for ch in range(3):
-            h, _ = np.histogram(np.clip(c[:, ch], 0, 1), bins=8, range=(0, 1))
-            hist[q, ch * 8:(ch + 1) * 8] = h / max(h.sum(), 1)
-        ext[q] = robust_extents(pts)
+        members = order[starts[q]:starts[q + 1]]
+        if len(members) > 5000:
+            members = rng.choice(members, 5000, replace=False)
+        ext[q] = robust_extents(Ps[members])
     return Proposals(labels=labels, centroids=cent, colors=col, color_hists=hist, extents=ext,
                      point_counts=counts)
 
@@ -344,7 +381,7 @@ def robust_extents(pts: np.ndarray) -> np.ndarray:
     if len(pts) < 4:
         return np.zeros(3)
     X = pts - pts.mean(0)
-    _, _, Vt = np.linalg.svd(X[:: max(1, len(X) // 5000)], full_matrices=False)
+    _, _, Vt = np.linalg.svd(X, full_matrices=False)
     proj = X @ Vt.T
     e = np.percentile(proj, 95, axis=0) - np.percentile(proj, 5, axis=0)
     return np.sort(e)[::-1]

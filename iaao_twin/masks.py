@@ -52,11 +52,11 @@ class GeometricMaskGenerator:
         s = max(1, int(np.ceil(max(H, W) / self.work_size)))
         rows = np.arange(s // 2, H, s)
         cols = np.arange(s // 2, W, s)
-        z = depth_m[np.ix_(rows, cols)].astype(np.float64)
+        z = depth_m[np.ix_(rows, cols)].astype(np.float32)
         valid = np.isfinite(z) & (z > 0)
         if object_mask is not None:
             valid &= np.asarray(object_mask, dtype=bool)[np.ix_(rows, cols)]
-        z = np.where(valid, z, 0.0)
+        z = np.where(valid, z, np.float32(0))
         X = _camera_points(z, rows, cols, K_cv)
         footprint = z * s / K_cv[0, 0]
         rgb_low = rgb[np.ix_(rows, cols)]
@@ -103,12 +103,12 @@ class GeometricMaskGenerator:
         nb = np.where(use_b, take(Np, 3, n + 2), take(N, 1, n))
         xa = np.where(use_a, take(Xp, 0, n - 1), take(X, 0, n - 1))
         xb = np.where(use_b, take(Xp, 3, n + 2), take(X, 1, n))
-        known = (np.linalg.norm(na, axis=-1) > 0.5) & (np.linalg.norm(nb, axis=-1) > 0.5)
-        ang = np.degrees(np.arccos(np.clip(np.sum(na * nb, axis=-1), -1.0, 1.0)))
+        known = (np.einsum("...i,...i->...", na, na) > 0.25) & (np.einsum("...i,...i->...", nb, nb) > 0.25)
+        cos = np.einsum("...i,...i->...", na, nb)
         # LCCP convexity: with normals facing the camera, (n_a - n_b) . (x_a - x_b) > 0 on a convex crease
-        convex = np.sum((na - nb) * (xa - xb), axis=-1) > 0
-        thr_convex = np.inf if self.convex_deg is None else self.convex_deg
-        return known & ok & (ang > np.where(convex, thr_convex, self.concave_deg))
+        convex = np.einsum("...i,...i->...", na - nb, xa - xb) > 0
+        cos_convex = -2.0 if self.convex_deg is None else np.cos(np.radians(self.convex_deg))
+        return known & ok & (cos < np.where(convex, cos_convex, np.cos(np.radians(self.concave_deg))))
 
 
 def _pair_slices(axis):
@@ -137,9 +137,9 @@ def _check_inputs(rgb, depth_m, object_mask):
 
 def _camera_points(z, rows, cols, K_cv):
     """(h, w, 3) points in the OpenCV camera frame of the sampled pixels (full-resolution coordinates)."""
-    u = (cols[None, :] + 0.5 - K_cv[0, 2]) / K_cv[0, 0]
-    v = (rows[:, None] + 0.5 - K_cv[1, 2]) / K_cv[1, 1]
-    return np.stack([u * z, v * z, z], axis=-1)
+    u = ((cols[None, :] + 0.5 - K_cv[0, 2]) / K_cv[0, 0]).astype(z.dtype)
+    v = ((rows[:, None] + 0.5 - K_cv[1, 2]) / K_cv[1, 1]).astype(z.dtype)
+    return np.stack(np.broadcast_arrays(u * z, v * z, z), axis=-1)
 
 
 def _normals(X, ok_r, ok_d):
@@ -171,7 +171,7 @@ def _normals(X, ok_r, ok_d):
 def _lab(rgb):
     from skimage.color import rgb2lab
 
-    return rgb2lab(ndimage.uniform_filter(rgb.astype(np.float64) / 255.0, size=(3, 3, 1)))
+    return rgb2lab(ndimage.uniform_filter(rgb.astype(np.float32) / np.float32(255), size=(3, 3, 1)))
 
 
 def _segments_from_cuts(valid, cut_r, cut_d, min_pixels):
