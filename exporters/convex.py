@@ -20,7 +20,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-CACHE_VERSION = "3"
+CACHE_VERSION = "4"
+MAX_PIECES = 64  # more connected pieces than this: treated as a surface soup (voxel remesh)
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,9 @@ def closed_pieces(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh] | None:
     """
     merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
     for source in (merged, trimesh.Trimesh(mesh.vertices, mesh.faces, process=False)):
+        labels = trimesh.graph.connected_component_labels(source.face_adjacency, node_count=len(source.faces))
+        if labels.max(initial=0) + 1 > MAX_PIECES:  # a triangle soup, not an assembly: skip the slow split
+            continue
         pieces = [trimesh.Trimesh(p.vertices, p.faces, process=True) for p in source.split(only_watertight=False)]
         if pieces and all(p.is_watertight and p.is_volume for p in pieces):
             return pieces
@@ -259,8 +263,14 @@ def decompose_meshes(meshes: list[trimesh.Trimesh], settings: ConvexSettings, jo
                 computed[i] = _decompose_uncached(meshes[i].vertices, meshes[i].faces, settings)
                 bar.update(1)
         else:
-            # spawn: a clean process per worker (CoACD crashes in forked children)
-            ctx = multiprocessing.get_context("spawn")
+            # fork after importing the heavy modules once here: spawned workers spent 7-10 s each
+            # re-importing open3d and scipy on this 2-core machine
+            import coacd  # noqa: F401
+            import open3d  # noqa: F401
+            import scipy.ndimage  # noqa: F401
+            import skimage.measure  # noqa: F401
+
+            ctx = multiprocessing.get_context("fork")
             with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
                 futures = {i: pool.submit(_decompose_uncached, np.asarray(meshes[i].vertices),
                                           np.asarray(meshes[i].faces), settings) for i in todo}

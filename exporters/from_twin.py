@@ -51,7 +51,8 @@ def load_part_mesh(path: Path, part_id: str) -> trimesh.Trimesh:
         raise UserError(f"part {part_id}: mesh {path} has non-finite vertices; re-run reconstruct")
     diag = float(np.linalg.norm(mesh.extents))
     try:
-        hull_volume = float(mesh.convex_hull.volume)
+        with np.errstate(all="ignore"):
+            hull_volume = float(mesh.convex_hull.volume)
     except Exception:  # qhull fails on flat input
         hull_volume = 0.0
     if diag <= 0 or hull_volume < MIN_RELATIVE_VOLUME * diag**3:

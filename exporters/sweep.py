@@ -2,7 +2,7 @@
 
 Each movable joint in turn (the others held at the first keyframe) follows a ramp start -> lower limit ->
 upper limit -> start through its position actuator, with holds at the limits. Gravity is compensated
-(body_gravcomp = 1) during the sweep so the check measures jamming and collisions, not servo strength
+(gravcomp = 1 on every body) during the sweep so the check measures jamming and collisions, not servo strength
 against gravity. Without actuators (--no-actuators) the joint is placed kinematically along the ramp.
 """
 
@@ -118,8 +118,10 @@ def sweep_model(xml_path, settings: SweepSettings | None = None) -> dict:
     import mujoco
 
     settings = settings or SweepSettings()
-    m = mujoco.MjModel.from_xml_path(str(xml_path))
-    m.body_gravcomp[:] = 1.0
+    spec = mujoco.MjSpec.from_file(str(xml_path))
+    for body in spec.bodies:  # set before compiling: MuJoCo skips gravcomp when the compiled model has none
+        body.gravcomp = 1.0
+    m = spec.compile()
     d = mujoco.MjData(m)
     key = 0 if m.nkey else None
     if key is not None:

@@ -1,0 +1,107 @@
+"""Closed-loop verification on a real SAPIEN capture of the built-in cabinet: the exported ground-truth
+twin reproduces its own capture (depth error near zero), a twin with a wrong door axis clearly does not,
+the drawer sweeps its full range in MuJoCo, and verify.json / the residual PNG are written."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from exporters.export import ExportConfig, export_twin
+from exporters.sweep import sweep_model
+from exporters.verify import VerifyConfig, verify
+from iaao_twin.cli import main
+from iaao_twin.gt_twin import write_gt_twin
+from iaao_twin.twin_format import load_twin
+from test_export_fixtures import write_box_twin
+
+CHEAP = dict(coacd_threshold=0.2, max_hulls=8, progress=False)
+
+
+@pytest.fixture(scope="module")
+def cabinet_capture(tmp_path_factory) -> Path:
+    import os
+
+    os.environ.setdefault("VK_ICD_FILENAMES", "/usr/share/vulkan/icd.d/lvp_icd.json")
+    from sim_capture.capture import CaptureConfig, capture
+
+    out = tmp_path_factory.mktemp("cab") / "capture"
+    capture(CaptureConfig(source="cabinet", output=out, views=5, resolution=96, contact_sheet=False,
+                          progress=False))
+    return out
+
+
+@pytest.fixture(scope="module")
+def gt_twin(cabinet_capture) -> Path:
+    twin = cabinet_capture.parent / "gt_twin"
+    write_gt_twin(cabinet_capture, twin)
+    export_twin(ExportConfig(twin=twin, **CHEAP))
+    return twin
+
+
+def test_gt_twin_matches_gt(cabinet_capture, gt_twin):
+    twin = load_twin(gt_twin)
+    gt = json.loads((cabinet_capture / "gt" / "gt.json").read_text())
+    moving = [j for j in gt["joints"] if j.get("moving", True)]
+    assert [j.name for j in twin.joints] == [j["name"] for j in moving]
+    assert twin.base.id == "base" and len(twin.parts) == len(moving) + 1
+
+
+def test_closed_loop_of_gt_twin_is_near_zero(cabinet_capture, gt_twin):
+    r = verify(VerifyConfig(twin=gt_twin, capture=cabinet_capture, progress=False))
+    assert r["pass"], r["checks"]
+    saved = json.loads((gt_twin / "verify.json").read_text())
+    assert saved["checks"] == r["checks"]
+    assert (gt_twin / "verify_depth_residual.png").is_file()
+    for state in ("start", "end"):
+        s = r["closed_loop"]["states"][state]
+        assert s["depth_mae"] < 2e-3  # depth PNGs are whole millimetres: ~0.25 mm is quantisation
+        assert s["mask_iou"] > 0.98
+    assert all(j["rotation_error_deg"] < 1e-3 for j in r["ground_truth"]["joints"])
+    assert r["kinematics"]["pass"]
+
+
+def test_closed_loop_detects_a_wrong_axis(cabinet_capture, gt_twin, tmp_path):
+    bad = tmp_path / "bad_twin"
+    shutil.copytree(gt_twin / "parts", bad / "parts")
+    data = json.loads((gt_twin / "twin.json").read_text())
+    door = next(j for j in data["joints"] if j["type"] == "revolute")
+    d = np.asarray(door["axis"]["direction"], dtype=float)
+    tilt = np.cross(d, [1.0, 0.0, 0.0]) if abs(d[0]) < 0.9 else np.cross(d, [0.0, 1.0, 0.0])
+    door["axis"]["direction"] = (d + 0.7 * tilt / np.linalg.norm(tilt)).tolist()  # ~35 degrees off
+    (bad / "twin.json").write_text(json.dumps(data))
+    export_twin(ExportConfig(twin=bad, **CHEAP))
+    good = json.loads((gt_twin / "verify.json").read_text()) if (gt_twin / "verify.json").is_file() else \
+        verify(VerifyConfig(twin=gt_twin, capture=cabinet_capture, progress=False))
+    r = verify(VerifyConfig(twin=bad, capture=cabinet_capture, progress=False))
+    end_bad, end_good = r["closed_loop"]["states"]["end"], good["closed_loop"]["states"]["end"]
+    assert end_bad["depth_mae"] > 5 * end_good["depth_mae"]
+    assert not r["closed_loop"]["pass"] or not r["ground_truth"]["pass"]
+    assert not r["pass"]
+    # the start state does not depend on the axis: it still agrees
+    assert r["closed_loop"]["states"]["start"]["depth_mae"] < 2e-3
+
+
+def test_cabinet_drawer_sweeps_its_full_range(gt_twin):
+    r = sweep_model(gt_twin / "mjcf" / "model.xml")
+    twin = load_twin(gt_twin)
+    drawer = next(j for j in twin.joints if j.type == "prismatic")
+    row = next(j for j in r["joints"] if j["joint"] == drawer.name)
+    assert row["pass"], row
+    assert row["swept_fraction"] > 0.97
+    assert row["reached_upper"] == pytest.approx(drawer.limit[1], abs=row["reach_tolerance"])
+    assert all(j["pass_stable"] and j["pass_penetration"] for j in r["joints"])
+
+
+def test_verify_cli_without_capture(tmp_path, capsys):
+    twin = write_box_twin(tmp_path / "twin")
+    assert main(["export", str(twin), "--coacd-threshold", "0.2", "--max-hulls", "6"]) == 0
+    assert main(["verify", str(twin)]) == 0
+    out = capsys.readouterr().out
+    assert "PASS" in out
+    r = json.loads((twin / "verify.json").read_text())
+    assert set(r["checks"]) == {"load", "kinematics", "sweep"}
