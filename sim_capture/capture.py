@@ -27,6 +27,7 @@ from .states import JointState, choose_states
 
 STATES = ("start", "end")
 CONTACT_SHEET_VIEWS = 4
+MAX_DEPTH_UNITS = 65.535  # uint16 depth PNG at depth_unit_scale_factor 0.001
 POSE_AGREEMENT_TOL = 1e-4  # SAPIEN (float32) vs float64 URDF kinematics, world units
 
 
@@ -181,6 +182,9 @@ def capture(cfg: CaptureConfig, renderer=None) -> Path:
     for k, st in enumerate((start, end)):
         b_lo, b_hi = gt.whole_bounds(st.meshes)
         st.rig = make_rig(b_lo, b_hi, cfg.views, cfg.resolution, cfg.fov_deg, np.random.default_rng([cfg.seed, 2000 + k]))
+    if end.rig.far / 2.0 > MAX_DEPTH_UNITS or start.rig.far / 2.0 > MAX_DEPTH_UNITS:
+        raise UserError(f"the object is {size:.3g} units large: its depth would overflow the 16-bit depth PNG "
+                        f"(max {MAX_DEPTH_UNITS:g} units at 0.001 units per step); rescale the asset to about 1 unit")
     metres_per_unit = 1.0 if cfg.object_size_m is None else cfg.object_size_m / size
     t_gt = time.perf_counter()
 
