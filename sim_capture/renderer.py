@@ -50,7 +50,8 @@ def nvidia_present() -> bool:
 def choose_vulkan() -> VulkanChoice:
     """Decide which Vulkan driver SAPIEN will use (does not import sapien)."""
     if os.environ.get("VK_ICD_FILENAMES"):
-        return VulkanChoice(os.environ["VK_ICD_FILENAMES"], "VK_ICD_FILENAMES set by the user")
+        icd = os.environ["VK_ICD_FILENAMES"]
+        return VulkanChoice(icd, f"VK_ICD_FILENAMES={icd} (set by the user)")
     if ctypes.util.find_library("vulkan") is None:
         raise UserError(f"the Vulkan loader libvulkan.so.1 is missing, so SAPIEN cannot render; {SETUP_HINT}")
     if nvidia_present():
@@ -114,9 +115,9 @@ class Renderer:
         try:
             self.scene = sapien.Scene()
         except Exception as e:  # RuntimeError "failed to find a rendering device" and similar
-            raise UserError(f"SAPIEN found no usable Vulkan device ({str(e).splitlines()[0]}; driver: "
-                            f"{self.vulkan.reason}, Mesa {_mesa_version() or 'not installed'}); "
-                            f"SAPIEN 3 needs Mesa >= 25 or a GPU driver: {SETUP_HINT}") from e
+            raise UserError(f"SAPIEN found no usable Vulkan device ({str(e).splitlines()[0]}) with "
+                            f"{self.vulkan.reason}; SAPIEN 3 needs an NVIDIA driver or Mesa >= 25 lavapipe "
+                            f"(installed Mesa: {_mesa_version() or 'none'}): {SETUP_HINT}") from e
         self.scene.set_ambient_light([0.35, 0.35, 0.35])
         self.scene.add_directional_light([0.4, 0.6, -1.0], [0.7, 0.7, 0.7])
         self.scene.add_directional_light([-0.5, -0.3, -0.6], [0.35, 0.35, 0.35])

@@ -243,3 +243,19 @@ def test_list_scenes(capsys):
     assert cli.main(["capture", "--list-scenes"]) == 0
     text = capsys.readouterr().out
     assert "cabinet" in text and "(default)" in text
+
+
+def test_broken_vulkan_driver_gives_one_line_and_the_fix(asset_dir, tmp_path):
+    """A process whose Vulkan driver cannot render (here: a missing ICD file) stops with the set-up hint."""
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, VK_ICD_FILENAMES=str(tmp_path / "missing_icd.json"))
+    out = tmp_path / "o"
+    r = subprocess.run([sys.executable, "-m", "iaao_twin.cli", "capture", str(asset_dir), "-o", str(out),
+                        "--views", "1", "--resolution", "32"], capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 2
+    lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
+    assert len(lines) == 1 and "no usable Vulkan device" in lines[0] and "scripts/setup.sh" in lines[0]
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["asset"]
