@@ -293,9 +293,9 @@ def _proposals_from_clusters(members, node_points, views: _Views, cfg):
     good = (npts >= cfg.min_proposal_points) & (nviews >= cfg.min_proposal_views)
     # number proposals by size, largest first, so ids are stable and readable
     order = np.argsort(-npts * good, kind="stable")[: int(good.sum())]
-    new_id = np.full(k, -1, dtype=np.int64)
+    new_id = np.full(k + 1, -1, dtype=np.int64)  # the extra entry serves masks of no node
     new_id[order] = np.arange(len(order))
-    return np.where(ok, new_id[np.maximum(members, 0)], -1), len(order)
+    return np.where(ok, new_id[np.where(ok, members, k)], -1), len(order)
 
 
 def _vote_labels(M: np.ndarray, mask_prop: np.ndarray) -> np.ndarray:

@@ -83,3 +83,17 @@ def test_oversegmented_masks_merge_across_views(two_box_capture):
     for q in range(props.n):
         box_ids = ids[lab == q]
         assert np.bincount(box_ids).max() / len(box_ids) > 0.97
+
+
+def test_no_masks_or_no_points_give_no_proposals(two_box_capture):
+    cap, start, _ = two_box_capture
+    P, pv, pp, col, _ = state_points(cap.start, start, max_points=2000)
+    nothing = lambda rgb, depth, K, mask: np.full(depth.shape, -1, np.int32)  # noqa: E731
+    props = build_proposals(cap.start, P, pv, pp, col, nothing)
+    assert props.n == 0 and np.all(props.labels == -1)
+    empty = build_proposals(cap.start, np.zeros((0, 3)), np.zeros(0, int), np.zeros(0, int), np.zeros((0, 3)),
+                            GeometricMaskGenerator())
+    assert empty.n == 0 and empty.labels.shape == (0,)
+    with pytest.raises(ValueError, match="points_world"):
+        build_proposals(cap.start, np.zeros((5, 2)), np.zeros(5, int), np.zeros(5, int), np.zeros((5, 3)),
+                        GeometricMaskGenerator())

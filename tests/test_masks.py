@@ -150,3 +150,13 @@ def test_renderer_depth_matches_backprojection():
     m = boxes[0][0]
     _, dist, _ = trimesh.proximity.closest_point(m + boxes[1][0], pts[::7])
     assert np.max(dist) < 1e-4
+
+
+def test_empty_depth_and_bad_shapes():
+    gen = GeometricMaskGenerator()
+    rgb = np.zeros((H, W, 3), np.uint8)
+    assert np.all(gen(rgb, np.zeros((H, W), np.float32), K, None) == -1)
+    with pytest.raises(ValueError, match="rgb"):
+        gen(rgb[:10], np.ones((H, W), np.float32), K, None)
+    with pytest.raises(ValueError, match="object_mask"):
+        gen(rgb, np.ones((H, W), np.float32), K, np.ones((3, 3), bool))
