@@ -7,6 +7,7 @@ mask, transforms.json), gt/ (gt.json, trans.json, meshes/, seg/), contact_sheet.
 from __future__ import annotations
 
 import time
+from collections import deque
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -28,7 +29,8 @@ from .states import JointState, choose_states
 STATES = ("start", "end")
 CONTACT_SHEET_VIEWS = 4
 MAX_DEPTH_UNITS = 65.535  # uint16 depth PNG at depth_unit_scale_factor 0.001
-POSE_AGREEMENT_TOL = 1e-4  # SAPIEN (float32) vs float64 URDF kinematics, world units
+POSE_AGREEMENT_TOL = 1e-4
+MAX_PENDING_WRITES = 8  # SAPIEN (float32) vs float64 URDF kinematics, world units
 
 
 @dataclass
@@ -218,7 +220,7 @@ def _render_states(cfg: CaptureConfig, renderer, asset: Asset, scenes, out: Path
     bar = tqdm(total=2 * cfg.views, desc="capture", unit="view", disable=not cfg.progress, leave=False)
     # PNG encoding runs in threads (zlib releases the GIL) while the next view renders.
     with ThreadPoolExecutor(max_workers=2) as pool:
-        futures = []
+        pending: deque = deque()
         for k, st in enumerate(scenes):
             d = out / st.name
             for sub in ("rgb", "depth", "mask"):
@@ -236,12 +238,14 @@ def _render_states(cfg: CaptureConfig, renderer, asset: Asset, scenes, out: Path
                 if cfg.depth_noise_mm > 0:
                     depth = depth_noise.apply_depth_noise(depth * metres_per_unit, v.points_cam_gl * metres_per_unit,
                                                           cfg.depth_noise_mm, noise_rng) / metres_per_unit
-                futures.append(pool.submit(_write_view, out, st.name, i, v, depth, lut))
+                pending.append(pool.submit(_write_view, out, st.name, i, v.rgb, depth, v.mask, gt.link_id_image(v.entity_id, lut)))
+                while len(pending) > MAX_PENDING_WRITES:  # bound memory when writing lags behind
+                    pending.popleft().result()
                 if i in sheet_idx:
                     rows[st.name].append((i, v.rgb, depth, v.mask))
                 bar.update(1)
             save_transforms(d, cfg.resolution, cfg.resolution, st.rig.K_cv, st.rig.poses, with_masks=True)
-        for f in futures:
+        for f in pending:
             f.result()  # re-raise any write error
     bar.close()
     t_end = time.perf_counter()
@@ -249,15 +253,17 @@ def _render_states(cfg: CaptureConfig, renderer, asset: Asset, scenes, out: Path
             "views_per_second": (2 * cfg.views - 1) / (t_end - t_first) if cfg.views > 1 else None}, rows
 
 
-def _write_view(out: Path, state: str, i: int, v, depth: np.ndarray, lut: np.ndarray) -> None:
+def _write_view(out: Path, state: str, i: int, rgb: np.ndarray, depth: np.ndarray, mask: np.ndarray,
+                link_id: np.ndarray) -> None:
+    """rgb (H, W, 3) uint8, depth (H, W) world units, mask (H, W) bool, link_id (H, W) uint16."""
     import cv2
 
     d = out / state
     name = f"{i:04d}.png"
-    cv2.imwrite(str(d / "rgb" / name), v.rgb[..., ::-1])
+    cv2.imwrite(str(d / "rgb" / name), rgb[..., ::-1])
     save_depth_png(d / "depth" / name, depth)
-    cv2.imwrite(str(d / "mask" / name), v.mask.astype(np.uint8) * 255)
-    gt.write_seg(out / "gt" / "seg" / state / name, v.entity_id, lut)
+    cv2.imwrite(str(d / "mask" / name), mask.astype(np.uint8) * 255)
+    cv2.imwrite(str(out / "gt" / "seg" / state / name), link_id.astype(np.uint16))
 
 
 def _capture_meta(cfg, src: Source, asset: Asset, states, moving, size, metres_per_unit, P, rig, renderer,

@@ -168,20 +168,19 @@ def trans_record(joints: list[Joint], moving: list[str], global_motion: np.ndarr
     }
 
 
-def write_seg(path: Path, entity_id: np.ndarray, entity_to_link_id: np.ndarray) -> None:
-    """(H, W) SAPIEN entity ids -> uint16 PNG of link ids (0 = background)."""
-    import cv2
-
-    ids = entity_to_link_id[np.minimum(entity_id, len(entity_to_link_id) - 1)]
-    cv2.imwrite(str(path), ids.astype(np.uint16))
-
-
 def entity_lookup(entity_ids: dict[str, int], ids: dict[str, int]) -> np.ndarray:
-    """Array mapping a SAPIEN entity id to a link id (0 for anything that is not a link)."""
-    lut = np.zeros(max(entity_ids.values()) + 2, dtype=np.uint16)
+    """Array mapping a SAPIEN entity id to a link id (0 for anything that is not a link): lut[entity_image]
+    is the (H, W) link-id image."""
+    lut = np.zeros(max(entity_ids.values()) + 1, dtype=np.uint16)
     for name, eid in entity_ids.items():
         lut[eid] = ids[name]
     return lut
+
+
+def link_id_image(entity_id: np.ndarray, lut: np.ndarray) -> np.ndarray:
+    """(H, W) SAPIEN entity ids -> (H, W) uint16 link ids (anything unknown -> 0)."""
+    e = np.where(entity_id < len(lut), entity_id, 0)
+    return lut[e]
 
 
 def write_gt_json(gt_dir: Path, gt: dict, trans: dict, legend: dict[str, int]) -> None:
