@@ -158,6 +158,25 @@ def _pose_state(renderer, asset: Asset, name: str, states: dict[str, JointState]
     return StateScene(name, qpos, T_root, poses, gt.group_meshes(link_meshes, poses, groups, moving))
 
 
+def _pose_both_states(cfg: CaptureConfig, renderer, asset: Asset, states, groups, moving):
+    """GT meshes, misalignment and camera rigs of both states: (start, end, object size, T_world_root_end)."""
+    link_meshes = gt.link_meshes(asset)
+    start = _pose_state(renderer, asset, "start", states, np.eye(4), link_meshes, groups, moving)
+    lo, hi = gt.whole_bounds(start.meshes)
+    size = float(np.max(hi - lo))
+    P = misalignment(cfg, (lo + hi) / 2, size)
+    end = _pose_state(renderer, asset, "end", states, P, link_meshes, groups, moving)
+    for k, st in enumerate((start, end)):
+        b_lo, b_hi = gt.whole_bounds(st.meshes)
+        rng = np.random.default_rng([cfg.seed, 2000 + k])
+        st.rig = make_rig(b_lo, b_hi, cfg.views, cfg.resolution, cfg.fov_deg, rng)
+        if st.rig.far / 2.0 > MAX_DEPTH_UNITS:
+            raise UserError(f"the object is {size:.3g} units large: its depth would overflow the 16-bit depth "
+                            f"PNG (max {MAX_DEPTH_UNITS:g} units at 0.001 units per step); rescale the asset "
+                            "to about 1 unit")
+    return start, end, size, P
+
+
 def capture(cfg: CaptureConfig, renderer=None) -> Path:
     """Render the two states and write the capture folder; returns its path."""
     t0 = time.perf_counter()
@@ -174,19 +193,8 @@ def capture(cfg: CaptureConfig, renderer=None) -> Path:
     renderer.load(asset.urdf_path)
     t_load = time.perf_counter()
 
-    link_meshes = gt.link_meshes(asset)
     groups = gt.link_groups(asset, moving)
-    start = _pose_state(renderer, asset, "start", states, np.eye(4), link_meshes, groups, moving)
-    lo, hi = gt.whole_bounds(start.meshes)
-    size = float(np.max(hi - lo))
-    P = misalignment(cfg, (lo + hi) / 2, size)
-    end = _pose_state(renderer, asset, "end", states, P, link_meshes, groups, moving)
-    for k, st in enumerate((start, end)):
-        b_lo, b_hi = gt.whole_bounds(st.meshes)
-        st.rig = make_rig(b_lo, b_hi, cfg.views, cfg.resolution, cfg.fov_deg, np.random.default_rng([cfg.seed, 2000 + k]))
-    if end.rig.far / 2.0 > MAX_DEPTH_UNITS or start.rig.far / 2.0 > MAX_DEPTH_UNITS:
-        raise UserError(f"the object is {size:.3g} units large: its depth would overflow the 16-bit depth PNG "
-                        f"(max {MAX_DEPTH_UNITS:g} units at 0.001 units per step); rescale the asset to about 1 unit")
+    start, end, size, P = _pose_both_states(cfg, renderer, asset, states, groups, moving)
     metres_per_unit = 1.0 if cfg.object_size_m is None else cfg.object_size_m / size
     t_gt = time.perf_counter()
 
@@ -238,7 +246,8 @@ def _render_states(cfg: CaptureConfig, renderer, asset: Asset, scenes, out: Path
                 if cfg.depth_noise_mm > 0:
                     depth = depth_noise.apply_depth_noise(depth * metres_per_unit, v.points_cam_gl * metres_per_unit,
                                                           cfg.depth_noise_mm, noise_rng) / metres_per_unit
-                pending.append(pool.submit(_write_view, out, st.name, i, v.rgb, depth, v.mask, gt.link_id_image(v.entity_id, lut)))
+                link_id = gt.link_id_image(v.entity_id, lut)
+                pending.append(pool.submit(_write_view, out, st.name, i, v.rgb, depth, v.mask, link_id))
                 while len(pending) > MAX_PENDING_WRITES:  # bound memory when writing lags behind
                     pending.popleft().result()
                 if i in sheet_idx:
@@ -311,7 +320,8 @@ def summary(capture_dir: Path) -> str:
             f"{m['resolution']}x{m['resolution']} px into {Path(capture_dir)}: {len(moving)} of {len(g['joints'])} "
             f"movable joints move: {jtxt}.{mis}{noise}; object size {m['object_size_m']:.3g} m "
             f"({m['metres_per_unit']:.3g} m per unit), camera distance {m['camera_distance_units']:.3g} units. "
-            f"Rendered with {m['renderer']['vulkan']}{_speed(m)}, {m['timings']['total_s']:.1f} s in all. Ground truth in gt/, overview in contact_sheet.png.")
+            f"Rendered with {m['renderer']['vulkan']}{_speed(m)}, {m['timings']['total_s']:.1f} s in all. "
+            "Ground truth in gt/, overview in contact_sheet.png.")
 
 
 def _speed(m: dict) -> str:
