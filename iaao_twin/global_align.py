@@ -147,7 +147,8 @@ def yaw_hypotheses(sup_s: np.ndarray, sup_e: np.ndarray, step_deg: float = 15.0)
 
 
 def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e: np.ndarray,
-                 voxel: float, gravity: bool = True, seed: int = 0, max_points: int = 3000) -> AlignResult:
+                 voxel: float, gravity: bool = True, seed: int = 0, max_points: int = 3000,
+                 max_tilt_deg: float = 10.0) -> AlignResult:
     """Find T_start_from_end locked on the base (see the module docstring).
 
     pts_s, nrm_s : (n, 3) start-state points and normals; pts_e, nrm_e : (m, 3) end-state ones.
@@ -176,13 +177,17 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
         hyps.append(fpfh_ransac(ce, cne, cs, cns, coarse, seed=seed + k, src_feat=feat_e, dst_feat=feat_s))
 
     tree = cKDTree(pts_s)
+    tree_sup = cKDTree(cs[sup_s])
 
     def score(T):
         # fine tolerance: a coarse one cannot tell a flipped base from the right one
         allf = inlier_fraction(ce, T, tree, tau)
         if not gravity:
             return allf
-        return inlier_fraction(ce[sup_e], T, tree, tau) + 0.5 * allf
+        if T[2, 2] < np.cos(np.deg2rad(max_tilt_deg)):
+            return -1.0  # z stays up: the object stands on the ground in both states
+        # support onto support: the end's lowest slab must land on the start's lowest slab
+        return inlier_fraction(ce[sup_e], T, tree_sup, 2 * coarse) + 0.5 * allf
 
     best, best_score = None, -1.0
     for k, T0 in enumerate(hyps):

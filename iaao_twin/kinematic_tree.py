@@ -41,12 +41,17 @@ def build_tree(points: np.ndarray, labels: np.ndarray, motions: list[np.ndarray]
     floor = 0.5 * voxel  # residuals below this are noise: no reason to leave the base
     for k in range(1, K):
         r_base = model_residual(motions[k], pts[k])
+        on_base = _touch(pts[k], pts[0], 3 * voxel)
         best, best_r = 0, r_base
         for j in range(1, K):
             if j == k or not _touch(pts[k], pts[j], 3 * voxel) or _is_ancestor(parents, k, j):
                 continue
             r = model_residual(np.linalg.inv(motions[j]) @ motions[k], pts[k])
-            if r * gain < best_r and r_base > floor:
+            # touching the base and moving cleanly relative to it: stay on the base; otherwise a part it
+            # touches wins when the motion relative to it is a cleaner joint (two hinges with parallel
+            # axes compose into one clean hinge, so contact decides there)
+            cleaner = r * gain < best_r and r_base > floor
+            if cleaner or (not on_base and r <= best_r + floor and best == 0):
                 best, best_r = j, r
         parents[k] = best
     return parents

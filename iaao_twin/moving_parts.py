@@ -124,13 +124,66 @@ def split_moving(ps: np.ndarray, ns: np.ndarray, moved_s: np.ndarray, qe: np.nda
         if best is None or best[0].score < min_points:
             break
         fit, S = best
-        in_s, in_e = part_motion.inliers(ps[S], qe[rem_e], fit.T, tau)
+        in_s, in_e = part_motion.inliers(ps[S], ns[S], qe[rem_e], ne[rem_e], fit.T, tau)
         if len(in_s) < min_points // 2 or len(in_e) < min_points // 2:
             break
-        parts.append(MovingPart(fit.T, S[in_s], rem_e[in_e], int(len(in_s) + len(in_e))))
+        same = _same_motion(parts, fit.T, ps[S[in_s]], tau)
+        if same is not None:  # leftovers of a part found before (e.g. next to its hinge): merge them
+            p = parts[same]
+            p.idx_start = np.union1d(p.idx_start, S[in_s])
+            p.idx_end = np.union1d(p.idx_end, rem_e[in_e])
+            p.score += int(len(in_s) + len(in_e))
+        elif len(in_s) >= min_points and len(in_e) >= min_points:
+            parts.append(MovingPart(fit.T, S[in_s], rem_e[in_e], int(len(in_s) + len(in_e))))
         rem_s = np.setdiff1d(rem_s, S[in_s])
         rem_e = np.setdiff1d(rem_e, rem_e[in_e])
+    return reassign(parts, ps, ns, moved_s, qe, ne, moved_e, voxel, min_points)
+
+
+def reassign(parts: list[MovingPart], ps, ns, moved_s, qe, ne, moved_e, voxel: float, min_points: int,
+             rounds: int = 3) -> list[MovingPart]:
+    """Undo the greedy order's mistakes: give every moved point to the motion that explains it best,
+    refit each motion on its own points, merge motions that became equal, drop parts left too small."""
+    from .global_align import icp
+
+    S_idx, E_idx = np.flatnonzero(moved_s), np.flatnonzero(moved_e)
+    if not parts or len(S_idx) == 0 or len(E_idx) == 0:
+        return parts
+    tree_e, tree_s = cKDTree(qe[E_idx]), cKDTree(ps[S_idx])
+    tau = 2.0 * voxel
+    for _ in range(rounds):
+        ds = np.stack([tree_e.query(transform_points(p.T, ps[S_idx]), distance_upper_bound=tau)[0]
+                       for p in parts], 1)
+        de = np.stack([tree_s.query(transform_points(np.linalg.inv(p.T), qe[E_idx]), distance_upper_bound=tau)[0]
+                       for p in parts], 1)
+        ls = np.where(np.isfinite(ds).any(1), np.argmin(ds, 1), -1)
+        le = np.where(np.isfinite(de).any(1), np.argmin(de, 1), -1)
+        new: list[MovingPart] = []
+        for k, p in enumerate(parts):
+            a, b = S_idx[ls == k], E_idx[le == k]
+            if len(a) < min_points or len(b) < min_points:
+                continue
+            T = icp(ps[a], ns[a], qe[E_idx], ne[E_idx], p.T, max_dist=tau, iters=20, tree=tree_e)
+            same = _same_motion(new, T, ps[a], tau)
+            if same is not None:
+                q = new[same]
+                q.idx_start, q.idx_end = np.union1d(q.idx_start, a), np.union1d(q.idx_end, b)
+                q.score += len(a) + len(b)
+            else:
+                new.append(MovingPart(T, a, b, int(len(a) + len(b))))
+        parts = new
+        if not parts:
+            break
     return parts
+
+
+def _same_motion(parts: list[MovingPart], T: np.ndarray, pts: np.ndarray, tol: float) -> int | None:
+    """Index of a found part whose motion moves (n, 3) pts to within tol (RMS) of where T does, else None."""
+    for k, p in enumerate(parts):
+        diff = transform_points(T, pts) - transform_points(p.T, pts)
+        if np.sqrt(np.mean(np.sum(diff ** 2, 1))) < tol:
+            return k
+    return None
 
 
 def assign_labels(ps: np.ndarray, qe: np.ndarray, motions: list[np.ndarray], seeds_s: dict[int, np.ndarray],

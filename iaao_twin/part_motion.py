@@ -92,18 +92,30 @@ def rotation_angle_deg(T: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
 
 
-def inliers(S: np.ndarray, target: np.ndarray, T: np.ndarray, tau: float, tree: cKDTree | None = None
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """Indices of (n, 3) S that land within tau of (m, 3) target after T, and of target within tau of T S."""
-    TS = transform_points(T, S)
-    d, _ = (tree or cKDTree(target)).query(TS, distance_upper_bound=tau)
-    d2, _ = cKDTree(TS).query(target, distance_upper_bound=tau)
-    return np.flatnonzero(np.isfinite(d)), np.flatnonzero(np.isfinite(d2))
+def _matched(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
+             k: int = 4) -> np.ndarray:
+    """(n,) bool: points with a neighbour in the tree within tau whose normal agrees (cos > min_cos)."""
+    k = min(k, tree.n)
+    d, j = tree.query(P, k=k, distance_upper_bound=tau)
+    d, j = d.reshape(len(P), k), j.reshape(len(P), k)
+    ok = np.isfinite(d)
+    cos = np.einsum("nkc,nc->nk", Qn[np.where(ok, j, 0)], Pn)
+    return (ok & (cos > min_cos)).any(1)
+
+
+def inliers(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.ndarray, T: np.ndarray, tau: float,
+            tree: cKDTree | None = None, min_cos: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Indices of (n, 3) S that land within tau of (m, 3) target after T with agreeing normals, and of
+    target within tau of T S. Normals decide between the two faces of a plate and reject flipped fits."""
+    TS, TSn = transform_points(T, S), S_n @ T[:3, :3].T
+    a = _matched(TS, TSn, tree or cKDTree(target), target_n, tau, min_cos)
+    b = _matched(target, target_n, cKDTree(TS), TSn, tau, min_cos)
+    return np.flatnonzero(a), np.flatnonzero(b)
 
 
 def best_motion(S: np.ndarray, S_n: np.ndarray, E: np.ndarray, E_n: np.ndarray, target: np.ndarray,
                 target_n: np.ndarray, voxel: float, seed: int = 0, max_points: int = 800,
-                tie: float = 0.03) -> MotionFit:
+                tie: float = 0.01) -> MotionFit:
     """Best rigid motion of start cluster S (n, 3) onto the moved end points `target` (k, 3), using the
     end cluster E (m, 3) for starting poses. Normals (same shapes) are needed for point-to-plane ICP."""
     rng = np.random.default_rng(seed)
@@ -122,7 +134,7 @@ def best_motion(S: np.ndarray, S_n: np.ndarray, E: np.ndarray, E_n: np.ndarray, 
         T = icp(Ss, Sn, Tt, Tn, T0, max_dist=4 * coarse, iters=10, tree=tree_t)
         T = icp(Ss, Sn, Tt, Tn, T, max_dist=coarse, iters=8, tree=tree_t)
         T = icp(Ss, Sn, Tt, Tn, T, max_dist=2 * voxel, iters=6, tree=tree_t)
-        a, b = inliers(S, target, T, tau, tree_full)
+        a, b = inliers(S, S_n, target, target_n, T, tau, tree_full)
         fits.append(MotionFit(T, int(len(a) + len(b)), rotation_angle_deg(T)))
     top = max(f.score for f in fits)
     near = [f for f in fits if f.score >= (1 - tie) * top]

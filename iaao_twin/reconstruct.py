@@ -1,8 +1,9 @@
 """The reconstruction pipeline: a capture folder in, a twin folder out (issue 3, DESIGN.md).
 
-Stages: 1 Gaussians per state, 2-3 masks and view-consistent proposals, 4 cross-state association,
-5 global alignment (base locked on the support), 6 moving-part discovery, 7 per-part motion (3D, then
-the 2D-3D refinement), 8 joint models, 9 part meshes, 10 kinematic tree. Never reads CAPTURE/gt/.
+Stages run here: 1 Gaussians per state, 5 global alignment (base locked on the support), 6 moving-part
+discovery (free-space change detection + sequential rigid fitting), 7 per-part motion (3D), 8 joint
+models, 9 part meshes (part_mesh's TSDF over both states), 10 kinematic tree. Not yet wired in: stages 2-4
+(mask proposals, association) and the 2D-3D refinement of stage 7. Never reads CAPTURE/gt/.
 """
 
 from __future__ import annotations
@@ -39,10 +40,6 @@ class ReconstructConfig:
     gravity: bool = field(default=True, metadata={
         "help": "world z is up and the object stands on the ground: the base is the part carrying the "
                 "support (use --no-gravity for captures in an arbitrary frame)"})
-    refine: bool = field(default=True, metadata={
-        "help": "2D-3D refinement of each part's motion against the other state's depth, mask and colour"})
-    refine_iters: int = field(default=60, metadata={"help": "iterations of the 2D-3D refinement"})
-    masks: str = field(default="geometric", metadata={"help": "2D mask generator for the proposals"})
     min_part_fraction: float = field(default=0.004, metadata={
         "help": "smallest moving part, as a fraction of the object's points"})
     max_parts: int = field(default=12, metadata={"help": "most moving parts to look for"})
@@ -68,8 +65,8 @@ class ReconstructResult:
                 "global_motion": np.asarray(self.twin.global_motion).tolist(), "timings": self.timings}
 
 
-STAGES = ("load", "gaussians", "global_align", "moving_parts", "part_motion", "refine_2d3d",
-          "kinematic_tree", "joint_fit", "part_mesh", "write")
+STAGES = ("load", "gaussians", "global_align", "moving_parts", "part_motion", "kinematic_tree",
+          "joint_fit", "part_mesh", "write")
 
 
 class _Timer:

@@ -1,0 +1,113 @@
+"""End-to-end reconstruction on small synthetic captures (open3d ray casting), and bad inputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from iaao_twin.cli import main
+from iaao_twin.errors import UserError
+from iaao_twin.joints import Joint
+from iaao_twin.reconstruct import ReconstructConfig, reconstruct
+from iaao_twin.twin_format import load_twin
+
+from test_recon_synthetic import make_capture
+
+
+@pytest.fixture(scope="module")
+def cabinet(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("cap") / "cabinet"
+    make_capture(out, "cabinet", views=24, res=192, misalign_deg=70, misalign_t=(0.3, -0.2, 0.0))
+    return out
+
+
+def _axis_err_deg(a, b):
+    return float(np.degrees(np.arccos(min(1.0, abs(float(np.dot(a, b)))))))
+
+
+def test_cabinet_door_and_drawer_recovered(cabinet, tmp_path):
+    res = reconstruct(ReconstructConfig(capture=cabinet, out=tmp_path / "twin", progress=False))
+    gt = [Joint.from_dict(j) for j in json.loads((cabinet / "gt" / "gt.json").read_text())["joints"]]
+    twin = load_twin(tmp_path / "twin")
+    assert sorted(j.type for j in twin.joints) == ["prismatic", "revolute"]
+    for g in gt:
+        j = next(j for j in twin.joints if j.type == g.type)
+        assert _axis_err_deg(j.direction, g.direction) < 1.0
+        if g.type == "revolute":
+            assert np.linalg.norm(np.cross(j.origin - g.origin, g.direction)) < 0.01
+            assert abs(abs(j.value_end - j.value_start) - abs(g.value_end - g.value_start)) < np.deg2rad(1)
+        else:
+            assert abs(abs(j.value_end - j.value_start) - abs(g.value_end - g.value_start)) < 0.01
+        assert j.residual is not None and 0 <= j.confidence <= 1
+    for f in ("gaussians_start.ply", "gaussians_end.ply", "labels_start.npy", "summary.png", "twin.json"):
+        assert (tmp_path / "twin" / f).is_file()
+    assert len(np.load(tmp_path / "twin" / "labels_start.npy")) == res.labels_start.shape[0]
+    gm = np.array(json.loads((cabinet / "gt" / "gt.json").read_text())["global_motion"])
+    assert np.abs(twin.global_motion - gm).max() < 5e-3
+    assert set(twin.timings) >= {"gaussians", "global_align", "moving_parts", "joint_fit", "part_mesh"}
+
+
+def test_no_motion_is_one_rigid_body(tmp_path):
+    cap = tmp_path / "still"
+    make_capture(cap, "laptop", views=8, res=96, values=(0.0,))
+    res = reconstruct(ReconstructConfig(capture=cap, out=tmp_path / "twin", progress=False))
+    assert res.twin.joints == []
+    assert any("no articulated part" in n for n in res.twin.notes)
+    assert [p.id for p in res.twin.parts] == ["base"]
+
+
+def _copy(cabinet: Path, tmp_path: Path) -> Path:
+    dst = tmp_path / "cap"
+    shutil.copytree(cabinet, dst)
+    return dst
+
+
+def _edit_transforms(cap: Path, state: str, fn) -> None:
+    p = cap / state / "transforms.json"
+    tf = json.loads(p.read_text())
+    fn(tf)
+    p.write_text(json.dumps(tf))
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing_state", "state folder"),
+    ("few_views", "at least 3"),
+    ("zero_depth", "zero or invalid"),
+    ("non_rigid", "not a rigid"),
+    ("size_mismatch", "transforms.json says"),
+    ("unreadable", "cannot be read"),
+])
+def test_bad_inputs_give_one_error_line_and_write_nothing(cabinet, tmp_path, capsys, case, message):
+    cap = _copy(cabinet, tmp_path)
+    if case == "missing_state":
+        shutil.rmtree(cap / "end")
+    elif case == "few_views":
+        _edit_transforms(cap, "end", lambda tf: tf.update(frames=tf["frames"][:2]))
+    elif case == "zero_depth":
+        for f in (cap / "start" / "depth").iterdir():
+            Image.fromarray(np.zeros((192, 192), np.uint16)).save(f)
+    elif case == "non_rigid":
+        _edit_transforms(cap, "start", lambda tf: tf["frames"][1]["transform_matrix"][0].__setitem__(0, 2.0))
+    elif case == "size_mismatch":
+        Image.fromarray(np.zeros((50, 60, 3), np.uint8)).save(cap / "end" / "rgb" / "0003.png")
+    elif case == "unreadable":
+        (cap / "start" / "depth" / "0002.png").write_bytes(b"not a png")
+    out = tmp_path / "twin"
+    rc = main(["reconstruct", str(cap), "-o", str(out), "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith("error: ") and message in err[-1]
+    assert not out.exists() and not list(tmp_path.glob(".twin.tmp-*"))
+
+
+def test_refuses_non_empty_output_before_working(cabinet, tmp_path):
+    out = tmp_path / "twin"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    with pytest.raises(UserError, match="--overwrite"):
+        reconstruct(ReconstructConfig(capture=cabinet, out=out, progress=False))
+    assert (out / "keep.txt").read_text() == "x"

@@ -1,0 +1,189 @@
+"""Per-stage tests of the reconstruction core on synthetic inputs with known answers."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from iaao_twin import gaussians as gs
+from iaao_twin import global_align, joint_fit, kinematic_tree, moving_parts, part_motion
+from iaao_twin.joints import joint_transform, transform_points
+
+
+def _box_surface(lo, hi, step, rng):
+    """(n, 3) points and outward (n, 3) normals sampled on the faces of an axis-aligned box."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    pts, nrm = [], []
+    for ax in range(3):
+        for side, val in ((-1, lo[ax]), (1, hi[ax])):
+            o = [a for a in range(3) if a != ax]
+            n = max(4, int(np.prod((hi - lo)[o]) / step ** 2))
+            p = np.empty((n, 3))
+            p[:, o] = lo[o] + rng.random((n, 2)) * (hi - lo)[o]
+            p[:, ax] = val
+            nn = np.zeros((n, 3))
+            nn[:, ax] = side
+            pts.append(p)
+            nrm.append(nn)
+    return np.concatenate(pts), np.concatenate(nrm)
+
+
+def _rigid(rotvec, t):
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+    T[:3, 3] = t
+    return T
+
+
+def test_fuse_plane_and_ply_round_trip(tmp_path):
+    rng = np.random.default_rng(0)
+    n = 20000
+    pts = np.c_[rng.random((n, 2)), np.zeros(n)]
+    samples = gs.PixelSamples(points=pts, colors=np.full((n, 3), 0.25), normals=np.tile([0, 0, 1.0], (n, 1)),
+                              footprint=np.full(n, 0.004), view=np.zeros(n, int), pixel=np.arange(n))
+    g = gs.fuse(samples, 0.02)
+    assert 2000 < g.n <= 2601  # about (1 / 0.02)^2 voxels
+    assert np.allclose(g.points[:, 2], 0) and np.allclose(g.normals, [0, 0, 1])
+    assert np.allclose(g.scales[:, 0], 0.01) and np.allclose(g.scales[:, 2], 0.001)  # max(fp, voxel/2)
+    gs.save_ply(tmp_path / "g.ply", g)
+    back = gs.load_ply(tmp_path / "g.ply")
+    header = (tmp_path / "g.ply").read_bytes()[:700].decode("ascii", "ignore")
+    for name in ("f_dc_0", "opacity", "scale_2", "rot_3", "nx"):
+        assert f"property float {name}" in header
+    assert np.allclose(back.points, g.points, atol=1e-6) and np.allclose(back.colors, 0.25, atol=1e-5)
+    assert np.allclose(back.opacity, g.opacity, atol=1e-5)
+
+
+def test_fuse_keeps_two_faces_of_a_thin_plate_apart():
+    # a 4 mm plate in 1 cm voxels: averaging both faces' normals would cancel them
+    rng = np.random.default_rng(1)
+    n = 4000
+    xy = rng.random((n, 2)) * 0.2
+    top = np.c_[xy, np.full(n, 0.004)]
+    bot = np.c_[xy, np.zeros(n)]
+    nrm = np.r_[np.tile([0, 0, 1.0], (n, 1)), np.tile([0, 0, -1.0], (n, 1))]
+    s = gs.PixelSamples(np.r_[top, bot], np.full((2 * n, 3), 0.5), nrm, np.full(2 * n, 0.002),
+                        np.zeros(2 * n, int), np.arange(2 * n))
+    g = gs.fuse(s, 0.01)
+    assert np.all(np.abs(g.normals[:, 2]) > 0.99)
+    assert np.sum(g.normals[:, 2] > 0) == np.sum(g.normals[:, 2] < 0)
+
+
+def test_icp_recovers_a_known_rigid_motion():
+    rng = np.random.default_rng(2)
+    P, N = _box_surface([0, 0, 0], [0.5, 0.3, 0.8], 0.01, rng)
+    P2, N2 = _box_surface([0.1, -0.2, 0], [0.2, 0.0, 0.1], 0.01, rng)  # asymmetric foot
+    P, N = np.r_[P, P2], np.r_[N, N2]
+    T_true = _rigid([0, 0, np.deg2rad(4)], [0.02, -0.01, 0.0])
+    Q, QN = transform_points(T_true, P), N @ T_true[:3, :3].T
+    T = global_align.icp(P, N, Q, QN, np.eye(4), max_dist=0.05, iters=60)
+    T = global_align.icp(P, N, Q, QN, T, max_dist=0.01, iters=30)
+    D = np.linalg.inv(T_true) @ T
+    assert part_motion.rotation_angle_deg(D) < 0.01 and np.linalg.norm(D[:3, 3]) < 1e-4
+
+
+def test_global_alignment_locks_on_the_support_not_the_larger_part():
+    # a thin base on the ground and a lid larger than it: the lid rotates 70 deg, the whole object
+    # rotates 100 deg about z and shifts; the base (support) must win although the lid has more points
+    rng = np.random.default_rng(3)
+    B, BN = _box_surface([-0.3, -0.2, 0], [0.3, 0.2, 0.03], 0.008, rng)
+    B2, B2N = _box_surface([-0.1, -0.15, 0.03], [0.25, 0.05, 0.04], 0.008, rng)
+    L, LN = _box_surface([-0.35, 0.2, 0.03], [0.35, 0.22, 0.6], 0.006, rng)
+    B, BN = np.r_[B, B2], np.r_[BN, B2N]
+    lid = joint_transform("revolute", [0, 0.2, 0.03], [1, 0, 0], np.deg2rad(-70))
+    M = _rigid([0, 0, np.deg2rad(100)], [0.2, -0.1, 0])
+    start_p, start_n = np.r_[B, L], np.r_[BN, LN]
+    end_p = transform_points(M, np.r_[B, transform_points(lid, L)])
+    end_n = np.r_[BN, LN @ lid[:3, :3].T] @ M[:3, :3].T
+    r = global_align.align_states(start_p, start_n, end_p, end_n, voxel=0.008)
+    D = M @ r.T_start_from_end  # identity when T_start_from_end = M^-1
+    assert part_motion.rotation_angle_deg(D) < 0.2 and np.linalg.norm(D[:3, 3]) < 3e-3
+
+
+def test_best_motion_reaches_a_large_edge_hinge_rotation():
+    rng = np.random.default_rng(4)
+    D, DN = _box_surface([0.25, -0.3, 0.0], [0.27, 0.3, 0.8], 0.01, rng)  # a door
+    H, HN = _box_surface([0.27, 0.2, 0.3], [0.31, 0.24, 0.5], 0.005, rng)  # its handle breaks the symmetry
+    D, DN = np.r_[D, H], np.r_[DN, HN]
+    T_true = joint_transform("revolute", [0.26, -0.3, 0], [0, 0, -1], np.deg2rad(120))
+    E, EN = transform_points(T_true, D), DN @ T_true[:3, :3].T
+    fit = part_motion.best_motion(D, DN, E, EN, E, EN, voxel=0.01)
+    T = part_motion.refine_motion(D, DN, E, EN, fit.T, 0.01)
+    err = np.linalg.inv(T_true) @ T
+    assert part_motion.rotation_angle_deg(err) < 0.1
+
+
+@pytest.mark.parametrize("deg", [3.0, 45.0, 178.0])
+def test_joint_fit_known_axis_from_known_rotation(deg):
+    rng = np.random.default_rng(5)
+    pts = rng.random((500, 3)) * [0.02, 0.5, 0.8] + [0.3, -0.25, 0]
+    o, d = np.array([0.31, -0.25, 0.0]), np.array([0.0, 0.0, 1.0])
+    T = joint_transform("revolute", o, d, np.deg2rad(deg))
+    m = joint_fit.fit_joint(T, pts)
+    assert m.type == "revolute"
+    assert np.degrees(np.arccos(abs(m.direction @ d))) < 1e-6
+    assert np.linalg.norm(np.cross(m.origin - o, d)) < 1e-6  # the fitted point lies on the true axis
+    assert abs(np.degrees(m.value) - deg) < 1e-6
+    assert m.residual < 1e-9
+
+
+def test_joint_fit_prismatic_and_no_motion():
+    pts = np.random.default_rng(6).random((300, 3))
+    d = np.array([1.0, 2.0, 0.0]) / np.sqrt(5)
+    m = joint_fit.fit_joint(joint_transform("prismatic", [0, 0, 0], d, 0.07), pts)
+    assert m.type == "prismatic" and abs(m.value - 0.07) < 1e-9 and np.allclose(m.direction, d)
+    # a tiny spurious rotation on top of a slide is still a slide
+    T = _rigid([0, 0, np.deg2rad(0.2)], d * 0.07)
+    assert joint_fit.fit_joint(T, pts).type == "prismatic"
+    assert joint_fit.fit_joint(np.eye(4), pts) is None
+
+
+def test_visibility_votes_free_and_occupied():
+    # one camera looking down -z at a floor 1 m away: a point half-way is in free space, one on the floor
+    # is occupied, one below the floor is hidden
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    T = np.eye(4)
+    T[2, 3] = 1.0  # camera at z=1 looking along -z (OpenGL)
+    obs = gs.StateImages(depth_m=np.ones((1, 64, 64), np.float32), mask=np.ones((1, 64, 64), bool),
+                         rgb=np.zeros((1, 64, 64, 3), np.uint8), K_cv=K, T_world_cam_gl=T[None])
+    free, occ = moving_parts.visibility_votes(np.array([[0, 0, 0.5], [0, 0, 0.0], [0, 0, -0.5]]), obs, 0.01)
+    assert free.tolist() == [1, 0, 0] and occ.tolist() == [0, 1, 0]
+
+
+def test_split_moving_separates_touching_door_and_drawer():
+    rng = np.random.default_rng(7)
+    door, door_n = _box_surface([0.25, -0.3, 0.36], [0.27, 0.3, 0.8], 0.008, rng)
+    drw, drw_n = _box_surface([0.25, -0.3, 0.0], [0.27, 0.3, 0.355], 0.008, rng)  # touches the door
+    h1, h1n = _box_surface([0.27, 0.2, 0.5], [0.3, 0.24, 0.7], 0.005, rng)  # handles
+    h2, h2n = _box_surface([0.27, -0.1, 0.15], [0.3, 0.1, 0.19], 0.005, rng)
+    door, door_n, drw, drw_n = np.r_[door, h1], np.r_[door_n, h1n], np.r_[drw, h2], np.r_[drw_n, h2n]
+    T_door = joint_transform("revolute", [0.26, -0.3, 0], [0, 0, -1], np.deg2rad(60))
+    T_drw = joint_transform("prismatic", [0, 0, 0], [1, 0, 0], 0.2)
+    ps, ns = np.r_[door, drw], np.r_[door_n, drw_n]
+    qe = np.r_[transform_points(T_door, door), transform_points(T_drw, drw)]
+    ne = np.r_[door_n @ T_door[:3, :3].T, drw_n]
+    truth = np.r_[np.zeros(len(door), int), np.ones(len(drw), int)]
+    parts = moving_parts.split_moving(ps, ns, np.ones(len(ps), bool), qe, ne, np.ones(len(qe), bool),
+                                      voxel=0.008, min_points=50)
+    assert len(parts) == 2
+    for p in parts:
+        owner = np.bincount(truth[p.idx_start], minlength=2)
+        assert owner.max() / owner.sum() > 0.97
+        T_true = T_door if owner.argmax() == 0 else T_drw
+        assert part_motion.rotation_angle_deg(np.linalg.inv(T_true) @ p.T) < 0.5
+
+
+def test_kinematic_tree_finds_a_nested_joint():
+    rng = np.random.default_rng(8)
+    arm1, _ = _box_surface([0, 0, 0.1], [0.4, 0.05, 0.12], 0.01, rng)
+    arm2, _ = _box_surface([0.4, 0, 0.1], [0.6, 0.05, 0.12], 0.01, rng)  # hangs on arm1's tip
+    base, _ = _box_surface([0, 0, 0], [0.6, 0.05, 0.05], 0.01, rng)
+    hinge, _ = _box_surface([0, 0, 0.05], [0.03, 0.05, 0.1], 0.01, rng)  # arm1 rests on it, arm2 does not
+    base = np.r_[base, hinge]
+    M1 = joint_transform("revolute", [0, 0, 0.11], [0, 1, 0], np.deg2rad(-30))
+    J2 = joint_transform("revolute", [0.4, 0, 0.11], [0, 1, 0], np.deg2rad(-40))
+    pts = np.r_[base, arm1, arm2]
+    labels = np.r_[np.zeros(len(base), int), np.ones(len(arm1), int), np.full(len(arm2), 2)]
+    parents = kinematic_tree.build_tree(pts, labels, [np.eye(4), M1, M1 @ J2], voxel=0.01)
+    assert parents == [-1, 0, 1]
