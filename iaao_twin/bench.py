@@ -224,6 +224,15 @@ def _ensure_capture(item: BenchItem, cfg: BenchConfig, cap: Path, logs: Path, en
     return {**rec, "cached": False, "path": str(cap)}
 
 
+def _verify(twin: Path, cap: Path, logs: Path, env: dict[str, str], timeout_s: float) -> dict[str, Any]:
+    """verify exits 1 when a check fails but verify.json is written: that is a result, not a crash."""
+    rec = run_stage(["verify", str(twin), "--capture", str(cap)], logs / "verify.log", env, timeout_s)
+    rec["checks_failed"] = rec["rc"] == 1 and (twin / "verify.json").is_file()
+    if rec["checks_failed"]:
+        rec.update(rc=0, error=None)
+    return rec
+
+
 def run_item(item: BenchItem, cfg: BenchConfig, env: dict[str, str]) -> dict[str, Any]:
     """All stages of one run; a failing stage is recorded and the stages that need it are skipped."""
     run_dir = Path(cfg.out) / "runs" / item.run_id
@@ -244,7 +253,7 @@ def run_item(item: BenchItem, cfg: BenchConfig, env: dict[str, str]) -> dict[str
     if stages.get("reconstruct", {}).get("rc") == 0:
         stages["export"] = run_stage(["export", str(twin)], logs / "export.log", env, t)
         if stages["export"]["rc"] == 0:
-            stages["verify"] = run_stage(["verify", str(twin), "--capture", str(cap)], logs / "verify.log", env, t)
+            stages["verify"] = _verify(twin, cap, logs, env, t)
         stages["evaluate"] = run_stage(["evaluate", str(twin), "--gt", str(cap / "gt")], logs / "evaluate.log",
                                        env, t)
     _collect_outputs(rec, twin)
