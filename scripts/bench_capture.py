@@ -5,12 +5,14 @@ of a full 2 x 64-view capture at 512 px after start-up (target < 15 s).
 
 "render" = SAPIEN picture (Color + Position + Segmentation) and conversion only; "capture" = the whole
 `capture()` call per view, PNG writing and ground truth included. The first picture of the process (shader
-compilation) is done before any timing and reported apart.
+compilation) is done before any timing and reported apart. "CPU s" is the process's CPU time (all threads):
+on an otherwise idle 2-core machine the wall time approaches CPU s / 2.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -42,14 +44,12 @@ def render_rate(source: str, resolution: int, n: int) -> float:
     return n / (time.perf_counter() - t)
 
 
-def capture_time(source: str, resolution: int, views: int, tmp: Path) -> tuple[float, dict]:
+def capture_time(source: str, resolution: int, views: int, tmp: Path) -> tuple[float, float]:
+    """(wall seconds, CPU seconds of all this process's threads, lavapipe's included) of one capture."""
     out = tmp / f"{Path(source).name}-{resolution}-{views}"
-    t = time.perf_counter()
+    t, c = time.perf_counter(), time.process_time()
     capture(CaptureConfig(source, out, views=views, resolution=resolution, progress=False, overwrite=True))
-    wall = time.perf_counter() - t
-    import json
-
-    return wall, json.loads((out / "capture.json").read_text())["timings"]
+    return time.perf_counter() - t, time.process_time() - c
 
 
 def main() -> int:
@@ -66,14 +66,15 @@ def main() -> int:
         startup = time.perf_counter() - t
         print(f"start-up (first picture, shader compilation): {startup:.1f} s  "
               f"[{shared_renderer().device_name}]")
-        print(f"| source | px | render views/s | capture views/s | 2 x {args.views} views wall s |")
-        print("|---|---|---|---|---|")
+        print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores (other jobs slow every number)")
+        print(f"| source | px | render views/s | capture views/s | 2 x {args.views} views wall s | CPU s |")
+        print("|---|---|---|---|---|---|")
         for src in sources:
             for px in (256, 512):
                 rate = render_rate(src, px, 32)
-                wall, tm = capture_time(src, px, args.views, tmp)
-                print(f"| {Path(src).name} | {px} | {rate:.1f} | {2 * args.views / wall:.1f} | {wall:.1f} |",
-                      flush=True)
+                wall, cpu = capture_time(src, px, args.views, tmp)
+                print(f"| {Path(src).name} | {px} | {rate:.1f} | {2 * args.views / wall:.1f} | {wall:.1f} "
+                      f"| {cpu:.1f} |", flush=True)
     return 0
 
 
