@@ -46,6 +46,7 @@ def write_summary(path, pts_start: np.ndarray, labels_start: np.ndarray, pts_end
     both = np.concatenate([P, Q]) if len(Q) else P
     lo, hi = (both.min(0), both.max(0)) if len(both) else (np.zeros(3), np.ones(3))
     size = float(np.max(hi - lo)) or 1.0
+    azim = _view_azimuth(P, lp, joints, part_names)
     fig = plt.figure(figsize=(12, 6.2))
     for col, (pts, lab, name) in enumerate(((P, lp, "start"), (Q, lq, "end (mapped into the start frame)"))):
         ax = fig.add_subplot(1, 2, col + 1, projection="3d")
@@ -53,17 +54,18 @@ def write_summary(path, pts_start: np.ndarray, labels_start: np.ndarray, pts_end
         ax.scatter(*pts[sel].T, c=_colors(lab[sel]), s=3.0, depthshade=False, linewidths=0)
         for j in joints:
             _draw_joint(ax, j, pts, lab, part_names, size)
-        _frame(ax, lo, hi, name)
-    handles = [Line2D([], [], ls="", marker="o", color=_colors(np.array([k]))[0], label=n)
-               for k, n in enumerate(part_names)]
-    handles += [Line2D([], [], color="k", lw=2, label=_joint_text(j)) for j in joints]
-    fig.legend(handles=handles, loc="lower center", ncol=min(3, max(1, len(handles))), fontsize=9,
-               frameon=False)
+        _frame(ax, lo, hi, name, azim)
+    parts = [Line2D([], [], ls="", marker="o", color=_colors(np.array([k]))[0], label=n)
+             for k, n in enumerate(part_names)]
+    fig.legend(handles=parts, loc="lower left", ncol=1, fontsize=9, frameon=False, title="parts")
+    if joints:
+        fig.legend(handles=[Line2D([], [], color="k", lw=2, label=_joint_text(j)) for j in joints],
+                   loc="lower right", ncol=1, fontsize=9, frameon=False, title="joints")
     head = title or ("no articulated part found: one rigid body" if not joints else
                      f"{len(joints)} joint{'s' if len(joints) > 1 else ''}, {len(part_names)} parts")
     fig.suptitle(head)
-    fig.subplots_adjust(left=0, right=1, top=0.93, bottom=0.05 + 0.035 * int(np.ceil(len(handles) / 3)),
-                        wspace=0)
+    rows = max(len(part_names), len(joints))
+    fig.subplots_adjust(left=0, right=1, top=0.93, bottom=min(0.45, 0.06 + 0.032 * rows), wspace=0)
     fig.savefig(Path(path), dpi=90)
     plt.close(fig)
 
@@ -122,13 +124,28 @@ def _joint_text(j: Joint) -> str:
     return text
 
 
-def _frame(ax, lo, hi, title):
-    """Equal axis scales, a fixed oblique view, no axes clutter."""
+def _view_azimuth(P, lp, joints, part_names) -> float:
+    """Azimuth (degrees) of a viewpoint that faces the moving parts: from the object's centre towards
+    the mean centroid of the joints' child parts, turned 30 degrees for an oblique view."""
+    if len(P) == 0:
+        return -60.0
+    centre = P.mean(0)
+    cents = [c.mean(0) for c in (_part_points(j, P, lp, part_names) for j in joints) if len(c)]
+    if not cents:
+        return -60.0
+    d = np.mean(cents, axis=0) - centre
+    if np.hypot(d[0], d[1]) < 1e-9:
+        return -60.0
+    return float(np.degrees(np.arctan2(d[1], d[0]))) - 30.0
+
+
+def _frame(ax, lo, hi, title, azim=-60.0):
+    """Equal axis scales, an oblique view from azimuth `azim`, no axes clutter."""
     c, r = (lo + hi) / 2, max(float(np.max(hi - lo)) / 2, 1e-6)
     ax.set_xlim(c[0] - r, c[0] + r)
     ax.set_ylim(c[1] - r, c[1] + r)
     ax.set_zlim(c[2] - r, c[2] + r)
-    ax.set_box_aspect((1, 1, 1), zoom=1.35)
-    ax.view_init(elev=25, azim=-60)
+    ax.set_box_aspect((1, 1, 1), zoom=1.15)
+    ax.view_init(elev=25, azim=azim)
     ax.set_axis_off()
     ax.set_title(title)
