@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-CACHE_VERSION = "4"
+CACHE_VERSION = "5"
 MAX_PIECES = 64  # more connected pieces than this: treated as a surface soup (voxel remesh)
 
 
@@ -28,8 +28,8 @@ MAX_PIECES = 64  # more connected pieces than this: treated as a surface soup (v
 class ConvexSettings:
     threshold: float = 0.08  # CoACD concavity threshold (smaller = more, tighter hulls)
     max_hulls: int = 12  # upper bound on hulls per part (-1 = no bound)
-    voxel_resolution: int = 48  # voxels along the longest side for the watertight remesh
-    target_faces: int = 2000  # faces after simplification, before CoACD
+    voxel_resolution: int = 40  # voxels along the longest side for the watertight remesh
+    target_faces: int = 1000  # faces after simplification, before CoACD
     max_hull_vertices: int = 64  # vertices per hull (MuJoCo collides faster with small hulls)
     # CoACD search effort, well below its defaults (resolution 2000, nodes 20, iterations 150, depth 3):
     # on a 2-core CPU the defaults took 18-70 s for one cabinet body, these 1.6-8.5 s

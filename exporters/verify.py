@@ -89,8 +89,12 @@ def check_load_and_kinematics(twin_dir: Path, twin, meta: dict) -> tuple[dict, d
         load["urdf_yourdfpy"] = True
     except Exception as e:  # report, do not crash: this is the finding
         u, load["urdf_yourdfpy"], load["urdf_error"] = None, False, str(e)
-    m = mujoco.MjModel.from_xml_path(str(twin_dir / "mjcf" / "model.xml"))
-    scene = mujoco.MjModel.from_xml_path(str(twin_dir / "mjcf" / "scene.xml"))
+    try:
+        m = mujoco.MjModel.from_xml_path(str(twin_dir / "mjcf" / "model.xml"))
+        scene = mujoco.MjModel.from_xml_path(str(twin_dir / "mjcf" / "scene.xml"))
+    except ValueError as e:  # MuJoCo's compile errors
+        raise UserError(f"{twin_dir / 'mjcf'} does not load in MuJoCo ({str(e).splitlines()[0]}); "
+                        f"re-run `iaao-twin export {twin_dir} --overwrite`") from e
     d = mujoco.MjData(scene)
     if scene.nkey:
         mujoco.mj_resetDataKeyframe(scene, d, 0)

@@ -174,3 +174,30 @@ def test_mass_of_a_box():
     np.testing.assert_allclose(inert.com, [1.0, 0.0, 0.0], atol=1e-9)
     np.testing.assert_allclose(np.diag(inert.inertia), m / 12 * np.array([0.16 + 0.36, 0.04 + 0.36, 0.04 + 0.16]),
                                rtol=1e-6)
+
+
+def test_nested_joint_chain_fk(tmp_path):
+    """A knob hinged on the door: the joint origin undoes the parent's start pose and the start value."""
+    import yourdfpy
+
+    from iaao_twin.joints import Joint
+    from test_export_fixtures import DOOR_HINGE, box, box_cabinet_joints, box_cabinet_meshes
+
+    meshes = box_cabinet_meshes()
+    knob_axis_point = DOOR_HINGE + np.array([0.3, -0.03, 0.0])
+    meshes["knob"] = box(knob_axis_point + [0, -0.01, 0], [0.03, 0.02, 0.03])
+    joints = box_cabinet_joints() + [
+        Joint("knob_turn", "revolute", "door", "knob", knob_axis_point, [0, 1, 0], 0.3, 1.2, (-1.0, 2.0))]
+    twin = write_box_twin(tmp_path / "twin", joints=joints, meshes=meshes)
+    export_twin(ExportConfig(twin=twin, **CHEAP))
+    u = yourdfpy.URDF.load(str(twin / "urdf" / "model.urdf"), build_scene_graph=True, load_meshes=False)
+    door, knob = joints[0], joints[2]
+    knob_vertices = trimesh.load(twin / "parts" / "knob.obj", force="mesh", process=False).vertices
+    for state, M in (("start", np.eye(4)), ("end", door.motion() @ knob.motion())):
+        u.update_cfg({j.name: getattr(j, f"value_{state}") for j in joints})
+        got = _world_vertices_at(u, "knob", twin / "urdf" / "meshes" / "visual" / "knob_visual.obj")
+        np.testing.assert_allclose(got, knob_vertices @ M[:3, :3].T + M[:3, 3], atol=1e-9)
+    from exporters.verify import VerifyConfig, verify
+
+    r = verify(VerifyConfig(twin=twin, progress=False))
+    assert r["kinematics"]["pass"] and r["load"]["pass"]
