@@ -29,8 +29,9 @@ from .states import JointState, choose_states
 STATES = ("start", "end")
 CONTACT_SHEET_VIEWS = 4
 MAX_DEPTH_UNITS = 65.535  # uint16 depth PNG at depth_unit_scale_factor 0.001
-POSE_AGREEMENT_TOL = 1e-4
-MAX_PENDING_WRITES = 8  # SAPIEN (float32) vs float64 URDF kinematics, world units
+POSE_AGREEMENT_TOL = 1e-4  # SAPIEN (float32) vs float64 URDF kinematics, world units
+MAX_PENDING_WRITES = 8  # rendered views waiting for the PNG writer threads
+PNG_COMPRESSION = 1  # zlib level for RGB / mask / seg PNGs: half the time of level 3, ~6% larger files
 
 
 @dataclass
@@ -269,10 +270,11 @@ def _write_view(out: Path, state: str, i: int, rgb: np.ndarray, depth: np.ndarra
 
     d = out / state
     name = f"{i:04d}.png"
-    cv2.imwrite(str(d / "rgb" / name), rgb[..., ::-1])
+    fast = [cv2.IMWRITE_PNG_COMPRESSION, PNG_COMPRESSION]
+    cv2.imwrite(str(d / "rgb" / name), rgb[..., ::-1], fast)
     save_depth_png(d / "depth" / name, depth)
-    cv2.imwrite(str(d / "mask" / name), mask.astype(np.uint8) * 255)
-    cv2.imwrite(str(out / "gt" / "seg" / state / name), link_id.astype(np.uint16))
+    cv2.imwrite(str(d / "mask" / name), mask.astype(np.uint8) * 255, fast)
+    cv2.imwrite(str(out / "gt" / "seg" / state / name), link_id.astype(np.uint16), fast)
 
 
 def _capture_meta(cfg, src: Source, asset: Asset, states, moving, size, metres_per_unit, P, rig, renderer,

@@ -91,14 +91,19 @@ class View:
 
     rgb : (H, W, 3) uint8, background filled with Renderer.background.
     depth : (H, W) float32 depth along the viewing axis in world units, 0 where nothing was hit.
-    points_cam_gl : (H, W, 3) float32 surface points in the OpenGL camera frame (0 where no hit).
+    position : (H, W, 4) float32 SAPIEN Position buffer: xyz in the OpenGL camera frame (valid where mask).
     entity_id : (H, W) uint32 SAPIEN entity id per pixel, 0 = background.
     """
 
     rgb: np.ndarray
     depth: np.ndarray
-    points_cam_gl: np.ndarray
+    position: np.ndarray
     entity_id: np.ndarray
+
+    @property
+    def points_cam_gl(self) -> np.ndarray:
+        """(H, W, 3) float32 surface points in the OpenGL camera frame, 0 where nothing was hit."""
+        return np.where(self.mask[..., None], self.position[..., :3], np.float32(0))
 
     @property
     def mask(self) -> np.ndarray:
@@ -186,10 +191,9 @@ class Renderer:
         hit = (pos[..., 3] < 1) & (entity > 0)
         rgb = np.clip(color[..., :3] * 255.0 + 0.5, 0, 255).astype(np.uint8)
         rgb[~hit] = self.background
-        depth = np.where(hit, -pos[..., 2], 0.0).astype(np.float32)
-        points = np.where(hit[..., None], pos[..., :3], 0.0).astype(np.float32)
+        depth = np.where(hit, -pos[..., 2], np.float32(0))
         entity[~hit] = 0
-        return View(rgb, depth, points, entity)
+        return View(rgb, depth, pos, entity)
 
 
 @functools.lru_cache(maxsize=1)
