@@ -73,13 +73,14 @@ def report(out: Path, result: dict[str, Any], times: dict[str, float]) -> str:
     from .fsutil import read_json
 
     twin = out / "twin"
-    rows = [[j["gt"], j["type"], j["axis_ang"], j["axis_pos"], j["part_motion"],
+    rows = [[j["gt"], j["type"], j["pred"], j["axis_ang"], j["axis_pos"], j["part_motion"],
              "deg" if j["type"] == "revolute" else "units", j["cd_m"]] for j in result["joints"]]
-    rows += [[m["gt"], m["type"], "MISSING", None, None, None, None] for m in result["missing"]]
-    rows += [[f"(extra) {x['pred']}", x["type"], None, None, None, None, None] for x in result["extra"]]
+    rows += [[m["gt"], m["type"], "MISSING", None, None, None, None, None] for m in result["missing"]]
+    rows += [["(none: extra)", x["type"], x["pred"], None, None, None, None, None] for x in result["extra"]]
     s = result["summary"]
     v = verify_summary(read_json(twin / "verify.json")) if (twin / "verify.json").is_file() else None
-    lines = [text_table(["joint", "type", "axis err deg", "axis pos x0.1", "motion err", "", "CD-m"], rows), "",
+    lines = [text_table(["GT joint", "type", "predicted", "axis err deg", "axis pos x0.1", "motion err", "", "CD-m"],
+                        rows), "",
              "  ".join(f"{LABELS[k]} {s[k]:.3f}" for k in ("cd_s", "cd_m", "cd_w") if s[k] is not None)]
     if v:
         for st in ("start", "end"):
