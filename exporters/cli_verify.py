@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
                      f"max penetration {_fmt(j['max_penetration'])}, {'pass' if j['pass'] else 'FAIL'}")
     for state, s in r.get("closed_loop", {}).get("states", {}).items():
         lines.append(f"  {state}: depth error mean {_fmt(s['depth_mae'])} median {_fmt(s['depth_median'])}, "
-                     f"mask IoU {s['mask_iou']:.3f} over {s['views']} views")
+                     f"mask IoU {s['mask_iou']:.3f}, agreement {s['agreement']:.3f} over {s['views']} views")
     print("\n".join(lines))
     print(f"{'PASS' if r['pass'] else 'FAIL'}: wrote {cfg.twin}/verify.json")
     return 0 if r["pass"] else 1

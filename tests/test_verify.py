@@ -60,7 +60,7 @@ def test_closed_loop_of_gt_twin_is_near_zero(cabinet_capture, gt_twin):
     for state in ("start", "end"):
         s = r["closed_loop"]["states"][state]
         assert s["depth_mae"] < 2e-3  # depth PNGs are whole millimetres: ~0.25 mm is quantisation
-        assert s["mask_iou"] > 0.98
+        assert s["mask_iou"] > 0.98 and s["agreement"] > 0.98
     assert all(j["rotation_error_deg"] < 1e-3 for j in r["ground_truth"]["joints"])
     assert r["kinematics"]["pass"]
 
@@ -80,6 +80,7 @@ def test_closed_loop_detects_a_wrong_axis(cabinet_capture, gt_twin, tmp_path):
     r = verify(VerifyConfig(twin=bad, capture=cabinet_capture, progress=False))
     end_bad, end_good = r["closed_loop"]["states"]["end"], good["closed_loop"]["states"]["end"]
     assert end_bad["depth_mae"] > 5 * end_good["depth_mae"]
+    assert end_bad["agreement"] < end_good["agreement"] - 0.05
     assert not r["closed_loop"]["pass"] or not r["ground_truth"]["pass"]
     assert not r["pass"]
     # the start state does not depend on the axis: it still agrees
