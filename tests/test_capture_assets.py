@@ -19,6 +19,7 @@ ASSET_IDS = ["100015", "100129", "100952", "101085", "101773", "102442", "103100
 
 
 @pytest.mark.slow
+@pytest.mark.shared
 def test_every_shared_asset_captures(shared_assets, tmp_path):
     found = sorted(p.name for p in shared_assets.iterdir() if (p / "mobility.urdf").is_file())
     assert set(ASSET_IDS) <= set(found)
