@@ -87,7 +87,7 @@ def choose_states(asset: Asset, seed: int, default_state: dict[str, tuple[float,
         picked = joints is None or name in joints
         if explicit and name in explicit:
             start, end = explicit[name]
-            _check_limits(asset, j, start, end)
+            _check_limits(j, start, end, "--state")
         else:
             start, end = _default_pair(j, rng, default_state, must_move=joints is not None and picked)
             if not picked:
@@ -104,6 +104,7 @@ def _default_pair(j: UrdfJoint, rng: np.random.Generator, default_state: dict | 
     """(start, end) of a joint without --state: scene default, else seeded; must_move: named in --joints."""
     if default_state is not None and j.name in default_state:
         start, end = map(float, default_state[j.name])
+        _check_limits(j, start, end, "the scene's default state")
         if must_move and abs(end - start) < 1e-12 and can_move(j):
             return sample_pair(j, rng)
         return start, end
@@ -126,14 +127,14 @@ def _check_names(asset: Asset, movable: dict[str, UrdfJoint], names: list[str], 
             raise UserError(f"{option}: joint {name!r} {kind} in {asset.urdf_path}; movable joints: {listed}")
 
 
-def _check_limits(asset: Asset, j: UrdfJoint, start: float, end: float) -> None:
+def _check_limits(j: UrdfJoint, start: float, end: float, where: str) -> None:
+    if not (np.isfinite(start) and np.isfinite(end)):
+        raise UserError(f"{where} {j.name}: values must be finite numbers")
     if j.limit is None:
-        if not (np.isfinite(start) and np.isfinite(end)):
-            raise UserError(f"--state {j.name}: values must be finite numbers")
         return
     lo, hi = j.limit
     for v in (start, end):
         if not (lo - LIMIT_TOL <= v <= hi + LIMIT_TOL):
-            unit = "rad" if j.type == "revolute" else "units"
-            raise UserError(f"--state {j.name}={start:g}:{end:g}: {v:g} is outside the joint's limits "
+            unit = "units" if j.type == "prismatic" else "rad"
+            raise UserError(f"{where} {j.name}={start:g}:{end:g}: {v:g} is outside the joint's limits "
                             f"[{lo:g}, {hi:g}] {unit}; choose values inside them")

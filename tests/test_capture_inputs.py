@@ -259,3 +259,11 @@ def test_broken_vulkan_driver_gives_one_line_and_the_fix(asset_dir, tmp_path):
     lines = [ln for ln in r.stderr.splitlines() if ln.startswith("error:")]
     assert len(lines) == 1 and "no usable Vulkan device" in lines[0] and "scripts/setup.sh" in lines[0]
     assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["asset"]
+
+
+def test_scene_default_outside_limits_is_refused(asset_dir):
+    a = load_asset(asset_dir)
+    with pytest.raises(UserError, match="default state hinge=0:9"):
+        choose_states(a, seed=0, default_state={"hinge": (0.0, 9.0)})
+    with pytest.raises(UserError, match="does not have as a movable joint"):
+        choose_states(a, seed=0, default_state={"nope": (0.0, 1.0)})
