@@ -41,7 +41,7 @@ class GeometricMaskGenerator:
     depth_jump_footprints: float = 4.0  # ... when it is also larger than this many pixel footprints
     concave_deg: float = 20.0  # concave creases sharper than this are boundaries
     convex_deg: float | None = None  # None: convex creases never cut; a number: they cut above it
-    color_delta_e: float = 18.0  # CIELAB difference between neighbours that is a colour edge
+    color_delta_e: float = 12.0  # CIELAB difference between neighbours that is a colour edge
     min_pixels: int = 12  # segments smaller than this (on the work grid) are dropped and regrown
     grow_iters: int = 4  # label growth into boundary pixels, never across depth steps
 
@@ -59,8 +59,7 @@ class GeometricMaskGenerator:
         z = np.where(valid, z, np.float32(0))
         X = _camera_points(z, rows, cols, K_cv)
         footprint = z * s / K_cv[0, 0]
-        rgb_low = rgb[np.ix_(rows, cols)]
-        lab = _lab(rgb_low)
+        lab = _lab(_block_mean(rgb, s, len(rows), len(cols)))
         steps = {ax: self._depth_steps(z, footprint, valid, ax) for ax in (0, 1)}
         ok = {ax: _pairs_valid(valid, ax) & ~steps[ax] for ax in (0, 1)}
         N = _normals(X, ok[1], ok[0])
@@ -168,10 +167,21 @@ def _normals(X, ok_r, ok_d):
     return n
 
 
-def _lab(rgb):
+def _block_mean(rgb, s, h, w):
+    """(h, w, 3) float32 in [0, 1]: the mean colour of each s x s block of the work grid.
+
+    Averaging within a block calms texture without blurring across blocks, so a colour boundary stays
+    a full-strength step between two neighbouring grid pixels."""
+    H, W = rgb.shape[:2]
+    pad = ((0, max(0, h * s - H)), (0, max(0, w * s - W)), (0, 0))
+    x = np.pad(rgb[: h * s, : w * s], pad, mode="edge").astype(np.float32)
+    return x.reshape(h, s, w, s, 3).mean(axis=(1, 3)) / np.float32(255)
+
+
+def _lab(rgb01):
     from skimage.color import rgb2lab
 
-    return rgb2lab(ndimage.uniform_filter(rgb.astype(np.float32) / np.float32(255), size=(3, 3, 1)))
+    return rgb2lab(rgb01)
 
 
 def _segments_from_cuts(valid, cut_r, cut_d, min_pixels):
