@@ -18,7 +18,8 @@ from .render_mujoco import CameraSpec, RenderedView, model_with_cameras, princip
 
 DEPTH_MAE_TOL_REL = 0.01  # mean |depth error| below 1% of the object's bounding-box diagonal passes
 MASK_IOU_MIN = 0.9  # object mask IoU at or above this passes
-AGREEMENT_MIN = 0.9  # fraction of mask-union pixels seen by both with |depth error| <= the tolerance
+AGREEMENT_MIN = 0.9  # fraction of mask-union pixels seen by both with |depth error| <= ...
+AGREEMENT_TOL_REL = 0.02  # ... 2% of the object's diagonal (sensor noise at 1.5 mm @ 1 m stays inside)
 
 
 @dataclass
@@ -55,14 +56,15 @@ def state_cameras(capture: Capture, state: str, global_motion: np.ndarray, max_v
 
 
 def compare_state(capture: Capture, state: str, idx: list[int], views: list[RenderedView], depth_scale: float,
-                  body_to_part: dict[int, str], tol: float) -> tuple[dict, list[ViewComparison]]:
+                  body_to_part: dict[int, str], agree_tol: float) -> tuple[dict, list[ViewComparison]]:
     """Per-state figures (depth error over pixels both see, mask IoU, agreement) and per-part depth error.
 
-    Agreement: the fraction of pixels in either mask that both see with |depth error| <= tol, so it
-    drops both for depth errors and for silhouette mismatches.
+    Agreement: the fraction of pixels in either mask (less captured object pixels without a depth
+    measurement) that both see with |depth error| <= agree_tol, so it drops both for depth errors and
+    for silhouette mismatches.
     """
     st = capture.states[state]
-    abs_err, inter, union, agree = [], 0, 0, 0
+    abs_err, inter, union, agree, judged_n = [], 0, 0, 0, 0
     per_part: dict[str, list[np.ndarray]] = {}
     part_in_mask: dict[str, list[int]] = {}
     comps = []
@@ -77,7 +79,9 @@ def compare_state(capture: Capture, state: str, idx: list[int], views: list[Rend
         abs_err.append(err[both])
         inter += int(np.sum(mc & mr))
         union += int(np.sum(mc | mr))
-        agree += int(np.sum(both & (err <= tol)))
+        judged = (mc | mr) & ~(mc & (dc <= 0))  # a captured object pixel without depth (dropout) says nothing
+        agree += int(np.sum(both & (err <= agree_tol)))
+        judged_n += int(np.sum(judged))
         for b, part in body_to_part.items():
             sel = (v.body == b)
             per_part.setdefault(part, []).append(err[sel & both])
@@ -92,7 +96,7 @@ def compare_state(capture: Capture, state: str, idx: list[int], views: list[Rend
         "depth_median": float(np.median(e)) if e.size else None,
         "depth_p90": float(np.percentile(e, 90)) if e.size else None,
         "mask_iou": inter / union if union else 0.0,
-        "agreement": agree / union if union else 0.0,
+        "agreement": agree / judged_n if judged_n else 0.0,
         "parts": {},
     }
     for part, errs in per_part.items():
@@ -115,13 +119,15 @@ def closed_loop(xml_path: Path, capture: Capture, qpos: dict[str, np.ndarray], g
     body_to_part = {model.body(name).id: part for name, part in body_to_part_name.items()}
     tol = DEPTH_MAE_TOL_REL * extent
     out: dict = {"depth_mae_tolerance": tol, "mask_iou_min": MASK_IOU_MIN, "agreement_min": AGREEMENT_MIN,
+                 "agreement_tolerance": AGREEMENT_TOL_REL * extent,
                  "principal_point_offset_px": max(principal_point_offset(c) for c in all_cams), "states": {}}
     comparisons = {}
     first = 0
     for state in ("start", "end"):
         views = render_views(model, qpos[state], cams[state], first_camera=first)
         first += len(cams[state])
-        fig, comps = compare_state(capture, state, idxs[state], views, scales[state], body_to_part, tol)
+        fig, comps = compare_state(capture, state, idxs[state], views, scales[state], body_to_part,
+                                   AGREEMENT_TOL_REL * extent)
         fig["pass"] = bool(fig["depth_mae"] is not None and fig["depth_mae"] <= tol and fig["mask_iou"] >= MASK_IOU_MIN
                            and fig["agreement"] >= AGREEMENT_MIN)
         out["states"][state] = fig
