@@ -76,7 +76,8 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
             continue
         state = capture.states[name]
         if len(labels) != len(state.frames):
-            raise ValueError(f"pixel_labels[{name!r}] has {len(labels)} images for {len(state.frames)} frames")
+            raise ValueError(f"pixel_labels[{name!r}] has {len(labels)} images for "
+                             f"{len(state.frames)} frames")
         poses = None if name == "start" else {k: np.asarray(T, float) for k, T in T_start_from_end.items()}
         reader = ViewReader(state, None if images is None else images.get(name))
         _integrate_state(state, reader, labels, poses, volumes, voxel_size, cfg, progress)
@@ -117,7 +118,10 @@ def _integrate_state(state: CaptureState, reader: ViewReader, labels, poses, vol
         color = o3d.geometry.Image(np.ascontiguousarray(reader.rgb(i)[np.ix_(rows, cols)]))
         T_world_cam_gl = state.frames[i].T_world_cam_gl
         for k in parts:
-            T, scale = (T_world_cam_gl, 1.0) if poses is None else _moved_camera(poses[int(k)], T_world_cam_gl)
+            if poses is None:
+                T, scale = T_world_cam_gl, 1.0
+            else:
+                T, scale = _moved_camera(poses[int(k)], T_world_cam_gl)
             d = np.where(lab == k, depth * scale, 0).astype(np.float32)
             rgbd = o3d.geometry.RGBDImage.create_from_color_and_depth(
                 color, o3d.geometry.Image(d), depth_scale=1.0, depth_trunc=cfg.depth_max_m,
