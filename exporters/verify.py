@@ -139,13 +139,44 @@ def _axis_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def urdf_motions(capture_dir: Path, gt_joints: list[Joint]) -> dict[str, np.ndarray]:
+    """Start -> end world motion of each GT joint's child link from the asset URDF (yourdfpy FK at the
+    captured joint values of capture.json); empty when the asset is not available."""
+    import yourdfpy
+
+    meta_path = capture_dir / "capture.json"
+    if not meta_path.is_file():
+        return {}
+    meta = read_json(meta_path, "capture file")
+    urdf = Path(str(meta.get("asset", ""))) / "mobility.urdf"
+    states = meta.get("states", {})
+    if not urdf.is_file() or not states:
+        return {}
+    u = yourdfpy.URDF.load(str(urdf), build_scene_graph=True, load_meshes=False)
+    out = {}
+    poses = {}
+    for which in ("start", "end"):
+        u.update_cfg({k: float(v[which]) for k, v in states.items() if k in u.joint_map})
+        poses[which] = {g.name: u.get_transform(g.child, u.base_link) for g in gt_joints if g.child in u.link_map}
+    for name in poses["start"]:
+        out[name] = poses["end"][name] @ np.linalg.inv(poses["start"][name])
+    return out
+
+
 def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, extent: float) -> dict:
     """Match twin joints to moving GT joints (same type, closest axis) and compare each child part's
-    start -> end motion in the exported model with the GT motion, at the part's centroid."""
+    start -> end motion in the exported model with the GT motion, at the part's centroid. The GT motion
+    comes from the asset URDF articulated to the captured values when the asset is at hand (its frame is
+    the capture's start-state world), else from gt.json."""
     import trimesh
 
     gt = read_json(gt_path, "ground-truth file")
     gt_joints = [Joint.from_dict(jd) for jd in gt.get("joints", []) if jd.get("moving", True)]
+    from_urdf = urdf_motions(gt_path.parent.parent, gt_joints)
+    # the asset's frame is the capture's world only without re-placement or scaling: check, else gt.json
+    urdf_vs_json = {g.name: float(np.abs(from_urdf[g.name] - g.motion()).max()) for g in gt_joints
+                    if g.name in from_urdf}
+    from_urdf = {k: v for k, v in from_urdf.items() if urdf_vs_json[k] < 1e-6}
     d0, d1 = mujoco_state(m, "start"), mujoco_state(m, "end")
     pairs = []
     for j in twin.joints:
@@ -163,18 +194,20 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
         j, g = by_name[tj], gt_by_name[gj]
         link = meta["parts"][j.child]
         M_model = body_pose(m, d1, link) @ np.linalg.inv(body_pose(m, d0, link))
-        M_gt = g.motion()
+        M_gt = from_urdf.get(g.name, g.motion())
         centroid = np.asarray(trimesh.load(twin_dir / twin.part(j.child).mesh, force="mesh").vertices).mean(axis=0)
         c_model = M_model[:3, :3] @ centroid + M_model[:3, 3]
         c_gt = M_gt[:3, :3] @ centroid + M_gt[:3, 3]
         rot = _rot_deg(M_model[:3, :3] @ M_gt[:3, :3].T)
         trans = float(np.linalg.norm(c_model - c_gt))
-        rows.append({"joint": tj, "gt_joint": gj, "axis_angle_deg": _axis_angle_deg(j.direction, g.direction),
+        rows.append({"joint": tj, "gt_joint": gj, "gt_source": "asset URDF" if g.name in from_urdf else "gt.json",
+                     "gt_json_vs_urdf_max_abs": urdf_vs_json.get(g.name),
+                     "axis_angle_deg": _axis_angle_deg(j.direction, g.direction),
                      "rotation_error_deg": rot, "centroid_error": trans,
                      "pass": bool(rot <= GT_ROTATION_TOL_DEG and trans <= GT_TRANSLATION_TOL_REL * extent)})
     missing = [g.name for g in gt_joints if g.name not in used_g]
     extra = [j.name for j in twin.joints if j.name not in used_t]
-    return {"source": "gt.json joint motions", "rotation_tolerance_deg": GT_ROTATION_TOL_DEG,
+    return {"rotation_tolerance_deg": GT_ROTATION_TOL_DEG,
             "centroid_tolerance": GT_TRANSLATION_TOL_REL * extent, "joints": rows,
             "missing_gt_joints": missing, "extra_twin_joints": extra,
             "pass": bool(rows) and all(r["pass"] for r in rows) and not missing and not extra}
