@@ -21,14 +21,16 @@ LOW_CONFIDENCE = 0.5
 
 def write_summary(path, pts_start: np.ndarray, labels_start: np.ndarray, pts_end: np.ndarray,
                   labels_end: np.ndarray, joints: list[Joint], global_motion: np.ndarray,
-                  part_names: list[str], pts_end_frame: str = "end", title: str | None = None,
+                  part_names: list[str], pts_end_frame: str = "start", title: str | None = None,
                   seed: int = 0) -> None:
     """Write the summary PNG.
 
     pts_start : (n, 3) start-state points (world frame at start); labels_start : (n,) part index, -1 none.
-    pts_end : (m, 3) end-state points, in the end-state world frame (pts_end_frame="end", mapped here by
-        global_motion) or already in the start frame (pts_end_frame="start"); labels_end : (m,).
-    global_motion : (4, 4) end -> start. part_names : name of each part index (joint.child refers to them).
+    pts_end : (m, 3) end-state points, already mapped into the start-state world frame
+        (pts_end_frame="start", what reconstruct passes) or in the end-state world frame
+        (pts_end_frame="end": mapped here by global_motion); labels_end : (m,).
+    global_motion : (4, 4) end -> start; its rotation angle and translation are printed in the title.
+    part_names : name of each part index (joint.child refers to them).
     """
     P, lp = _check(pts_start, labels_start, "start")
     Q, lq = _check(pts_end, labels_end, "end")
@@ -63,6 +65,7 @@ def write_summary(path, pts_start: np.ndarray, labels_start: np.ndarray, pts_end
                    loc="lower right", ncol=1, fontsize=9, frameon=False, title="joints")
     head = title or ("no articulated part found: one rigid body" if not joints else
                      f"{len(joints)} joint{'s' if len(joints) > 1 else ''}, {len(part_names)} parts")
+    head += _motion_text(np.asarray(global_motion, float))
     fig.suptitle(head)
     rows = max(len(part_names), len(joints))
     fig.subplots_adjust(left=0, right=1, top=0.93, bottom=min(0.45, 0.06 + 0.032 * rows), wspace=0)
@@ -109,6 +112,19 @@ def _draw_joint(ax, j: Joint, pts, lab, part_names, size):
     if j.type == "revolute":
         ax.scatter(*j.origin, color="k", s=12)
     ax.text(*(tail + 1.05 * length * d), j.name, fontsize=8)
+
+
+def _motion_text(G: np.ndarray) -> str:
+    """'; object moved 12.3 deg, 0.045 m between the states' (nothing when it did not move)."""
+    A = G[:3, :3]
+    scale = float(np.cbrt(np.linalg.det(A)))
+    R = A / scale
+    ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+    dist = float(np.linalg.norm(G[:3, 3]))
+    if ang < 0.05 and dist < 1e-4 and abs(scale - 1) < 1e-4:
+        return ""
+    text = f"; object moved {ang:.1f} deg, {dist:.3f} m between the states"
+    return text + (f", scale {scale:.3f}" if abs(scale - 1) >= 1e-4 else "")
 
 
 def _joint_text(j: Joint) -> str:

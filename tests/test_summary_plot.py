@@ -32,8 +32,8 @@ def test_summary_shows_parts_and_joint(tmp_path):
     G = np.eye(4)
     G[:3, 3] = (1.0, 0.0, 0.0)  # end -> start: the end-state points are 1 m off in their own frame
     Q_end = transform_points(np.linalg.inv(G), Q)
-    write_summary(tmp_path / "s.png", P, lp, Q_end, lq, [j], G, ["base", "door"])
-    write_summary(tmp_path / "n.png", P, lp, Q, lq, [], np.eye(4), ["base", "door"], pts_end_frame="start")
+    write_summary(tmp_path / "s.png", P, lp, Q_end, lq, [j], G, ["base", "door"], pts_end_frame="end")
+    write_summary(tmp_path / "n.png", P, lp, Q, lq, [], np.eye(4), ["base", "door"])
     a = np.array(Image.open(tmp_path / "s.png"))
     b = np.array(Image.open(tmp_path / "n.png"))
     assert a.shape[0] > 400 and a.shape[1] > 800
@@ -52,6 +52,15 @@ def test_summary_rejects_mismatched_labels(tmp_path):
     with pytest.raises(ValueError, match="labels"):
         write_summary(tmp_path / "s.png", P, lp[:-1], Q, lq, [j], np.eye(4), ["base", "door"])
     assert not (tmp_path / "s.png").exists()
+
+
+def test_motion_text():
+    from iaao_twin.summary_plot import _motion_text
+
+    assert _motion_text(np.eye(4)) == ""
+    G = Joint("g", "revolute", "w", "o", (0, 0, 0), (0, 0, 1), 0.0, np.radians(30)).motion()
+    G[:3, 3] = (0.03, 0.04, 0)
+    assert "30.0 deg, 0.050 m" in _motion_text(G)
 
 
 def test_joint_text_flags_low_confidence():
