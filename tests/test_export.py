@@ -137,10 +137,15 @@ def test_no_actuators_and_cache(tmp_path):
     twin = write_box_twin(tmp_path / "twin")
     export_twin(ExportConfig(twin=twin, **CHEAP))  # warms the cache (or hits it from the module fixture)
     t0 = time.perf_counter()
-    r = export_twin(ExportConfig(twin=twin, actuators=False, overwrite=True, **CHEAP))
+    r = export_twin(ExportConfig(twin=twin, actuators=False, overwrite=True, damping=0.1, friction=0.2, **CHEAP))
     cached_s = time.perf_counter() - t0
     assert r.n_cached == 3 and cached_s < 10
-    assert mujoco.MjModel.from_xml_path(str(twin / "mjcf" / "model.xml")).nu == 0
+    m = mujoco.MjModel.from_xml_path(str(twin / "mjcf" / "model.xml"))
+    assert m.nu == 0
+    np.testing.assert_allclose(m.dof_damping, 0.1)
+    np.testing.assert_allclose(m.dof_frictionloss, 0.2)
+    dyn = etree.parse(str(twin / "urdf" / "model.urdf")).getroot().findall("joint/dynamics")
+    assert len(dyn) == 2 and all(float(d.get("damping")) == 0.1 and float(d.get("friction")) == 0.2 for d in dyn)
 
 
 def test_merge_hulls_reduces_and_covers():

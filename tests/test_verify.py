@@ -51,6 +51,28 @@ def test_gt_twin_matches_gt(cabinet_capture, gt_twin):
     assert twin.base.id == "base" and len(twin.parts) == len(moving) + 1
 
 
+def test_gt_twin_round_trips(gt_twin):
+    """yourdfpy and SAPIEN load the exported ground-truth URDF; joint types, axes, limits read back."""
+    import os
+
+    import yourdfpy
+
+    twin = load_twin(gt_twin)
+    u = yourdfpy.URDF.load(str(gt_twin / "urdf" / "model.urdf"), build_scene_graph=True, load_meshes=True)
+    for j in twin.joints:
+        uj = u.joint_map[j.name]
+        assert uj.type == j.type
+        np.testing.assert_allclose(uj.axis, j.direction, atol=1e-9)
+        assert (uj.limit.lower, uj.limit.upper) == pytest.approx(j.limit)
+    os.environ.setdefault("VK_ICD_FILENAMES", "/usr/share/vulkan/icd.d/lvp_icd.json")
+    import sapien
+
+    loader = sapien.Scene().create_urdf_loader()
+    loader.fix_root_link = True
+    robot = loader.load(str(gt_twin / "urdf" / "model.urdf"))
+    assert sorted(j.name for j in robot.get_active_joints()) == sorted(j.name for j in twin.joints)
+
+
 def test_closed_loop_of_gt_twin_is_near_zero(cabinet_capture, gt_twin):
     r = verify(VerifyConfig(twin=gt_twin, capture=cabinet_capture, progress=False))
     assert r["pass"], r["checks"]
