@@ -102,15 +102,23 @@ class MovingPart:
 
 def split_moving(ps: np.ndarray, ns: np.ndarray, moved_s: np.ndarray, qe: np.ndarray, ne: np.ndarray,
                  moved_e: np.ndarray, voxel: float, min_points: int, max_parts: int = 12,
-                 seed: int = 0) -> list[MovingPart]:
+                 seed: int = 0, hypotheses: list[np.ndarray] | None = None) -> list[MovingPart]:
     """Sequentially fit rigid motions to the moved points (see the module docstring).
 
     ps, ns : (n, 3) start points/normals; qe, ne : (m, 3) end points/normals mapped into the start world.
-    moved_s (n,) / moved_e (m,) bool from moved_mask.
+    moved_s (n,) / moved_e (m,) bool from moved_mask. hypotheses : (4, 4) start -> end motions from
+    cross-state correspondences (part_motion.feature_motions); when any of them explains enough points,
+    parts come from them only (refined with ICP), which separates flush parts that one spatial cluster
+    holds; the shape-prior search over cluster pairs is the fallback for objects without texture.
     """
     rem_s, rem_e = np.flatnonzero(moved_s), np.flatnonzero(moved_e)
     eps, tau = 2.5 * voxel, 2.0 * voxel
     parts: list[MovingPart] = []
+    if hypotheses:
+        parts, rem_s, rem_e = _parts_from_hypotheses(hypotheses, ps, ns, rem_s, qe, ne, rem_e, voxel,
+                                                     min_points, max_parts)
+        if parts:
+            return reassign(parts, ps, ns, moved_s, qe, ne, moved_e, voxel, min_points)
     while len(parts) < max_parts and len(rem_s) >= min_points and len(rem_e) >= min_points:
         cs = clusters(ps, rem_s, eps, min_points)
         ce = clusters(qe, rem_e, eps, min_points)
@@ -138,6 +146,46 @@ def split_moving(ps: np.ndarray, ns: np.ndarray, moved_s: np.ndarray, qe: np.nda
         rem_s = np.setdiff1d(rem_s, S[in_s])
         rem_e = np.setdiff1d(rem_e, rem_e[in_e])
     return reassign(parts, ps, ns, moved_s, qe, ne, moved_e, voxel, min_points)
+
+
+def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points, max_parts):
+    """Greedy: refine every hypothesis on the moved points it explains, keep the one explaining most,
+    remove its points, repeat. Returns (parts, remaining start indices, remaining end indices)."""
+    from .global_align import icp
+
+    tau = 2.0 * voxel
+    hyps = list(hyps)
+    parts: list[MovingPart] = []
+    while hyps and len(parts) < max_parts and len(rem_s) >= min_points and len(rem_e) >= min_points:
+        tree = cKDTree(qe[rem_e])
+        best = None
+        for h, T0 in enumerate(hyps):
+            a, _ = part_motion.inliers(ps[rem_s], ns[rem_s], qe[rem_e], ne[rem_e], T0, 1.5 * tau, tree)
+            if len(a) < min_points:
+                continue
+            S = rem_s[a]
+            T = T0
+            for dist in (1.5 * tau, tau):
+                T = icp(ps[S], ns[S], qe[rem_e], ne[rem_e], T, max_dist=dist, iters=15, tree=tree)
+            in_s, in_e = part_motion.inliers(ps[rem_s], ns[rem_s], qe[rem_e], ne[rem_e], T, tau, tree)
+            score = len(in_s) + len(in_e)
+            if best is None or score > best[0]:
+                best = (score, h, T, rem_s[in_s], rem_e[in_e])
+        if best is None:
+            break
+        score, h, T, S, E = best
+        hyps.pop(h)
+        if len(S) < min_points or len(E) < min_points:
+            continue
+        same = _same_motion(parts, T, ps[S], tau)
+        if same is not None:
+            p = parts[same]
+            p.idx_start, p.idx_end = np.union1d(p.idx_start, S), np.union1d(p.idx_end, E)
+            p.score += int(score)
+        else:
+            parts.append(MovingPart(T, S, E, int(score)))
+        rem_s, rem_e = np.setdiff1d(rem_s, S), np.setdiff1d(rem_e, E)
+    return parts, rem_s, rem_e
 
 
 def reassign(parts: list[MovingPart], ps, ns, moved_s, qe, ne, moved_e, voxel: float, min_points: int,

@@ -149,3 +149,125 @@ def refine_motion(P: np.ndarray, P_n: np.ndarray, Q: np.ndarray, Q_n: np.ndarray
     for k in (3.0, 2.0, 1.0):
         T = icp(P, P_n, Q, Q_n, T, max_dist=k * voxel, iters=30, tree=tree)
     return T
+
+
+# --- correspondence-based starting motions -------------------------------------------------------------
+# A flat door front and a flush drawer front are one coplanar cluster in the start state; ICP of such a
+# plate slides freely in its plane and any motion that keeps the plane scores well. Image features lifted
+# with depth tie points across the states, and a rigid motion that many of them agree on is a part's
+# motion (sequential RANSAC: each consensus set is one rigidly moving group).
+
+
+def lift_keypoints(images, moved_pix: np.ndarray, T_out_from_world: np.ndarray, max_features: int = 0,
+                   contrast: float = 0.015) -> tuple[np.ndarray, np.ndarray]:
+    """SIFT keypoints on the moved pixels of every view, lifted to 3D with the depth.
+
+    images : gaussians.StateImages; moved_pix : (V, H, W) bool; T_out_from_world (4, 4) maps the state's
+    world into the frame the points are returned in. Returns (points (k, 3), descriptors (k, 128) float32).
+    """
+    import cv2
+
+    sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast)
+    V, H, W = images.depth_m.shape
+    K = images.K_cv
+    pts, des_all = [], []
+    kernel = np.ones((5, 5), np.uint8)
+    for i in range(V):
+        if not moved_pix[i].any():
+            continue
+        m = cv2.dilate(moved_pix[i].astype(np.uint8) * 255, kernel)  # keypoints at a part's border too
+        kps, des = sift.detectAndCompute(cv2.cvtColor(images.rgb[i], cv2.COLOR_RGB2GRAY), m)
+        if des is None or len(kps) == 0:
+            continue
+        c = np.clip(np.round(np.array([k.pt for k in kps])).astype(int), 0, [W - 1, H - 1])
+        z = images.depth_m[i, c[:, 1], c[:, 0]]
+        ok = (z > 0) & moved_pix[i, c[:, 1], c[:, 0]]
+        if images.mask is not None:
+            ok &= images.mask[i, c[:, 1], c[:, 0]]
+        # OpenCV keypoints have pixel centres at integers, K_cv at +0.5
+        x = (c[:, 0] + 0.5 - K[0, 2]) / K[0, 0] * z
+        y = (c[:, 1] + 0.5 - K[1, 2]) / K[1, 1] * z
+        T = T_out_from_world @ images.T_world_cam_gl[i]
+        gl = np.stack([x, -y, -z], 1)[ok]
+        pts.append(gl @ T[:3, :3].T + T[:3, 3])
+        des_all.append(des[ok].astype(np.float32))
+    if not pts:
+        return np.zeros((0, 3)), np.zeros((0, 128), np.float32)
+    return np.concatenate(pts), np.concatenate(des_all)
+
+
+def match_keypoints(Ps: np.ndarray, Ds: np.ndarray, Pe: np.ndarray, De: np.ndarray, min_sep: float,
+                    ratio: float = 0.8, k: int = 10) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (a (j,), b (j,)) of start keypoints a matched to end keypoints b.
+
+    Lowe's ratio test, but against the best descriptor of a DIFFERENT 3D place (>= min_sep away): the same
+    surface point seen in several views gives several near-equal descriptors, which is no ambiguity.
+    """
+    import cv2
+
+    if len(Ps) < 3 or len(Pe) < 3:
+        return np.zeros(0, int), np.zeros(0, int)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(Ds, De, k=min(k, len(Pe)))
+    a, b = [], []
+    for i, ms in enumerate(knn):
+        j1 = ms[0].trainIdx
+        for m in ms[1:]:
+            if np.linalg.norm(Pe[m.trainIdx] - Pe[j1]) > min_sep:
+                if ms[0].distance < ratio * m.distance:
+                    a.append(i)
+                    b.append(j1)
+                break
+    return np.array(a, dtype=int), np.array(b, dtype=int)
+
+
+def kabsch(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(4, 4) least-squares rigid motion taking (n, 3) p onto (n, 3) q."""
+    cp, cq = p.mean(0), q.mean(0)
+    U, _, Vt = np.linalg.svd((p - cp).T @ (q - cq))
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
+    T = np.eye(4)
+    T[:3, :3] = Vt.T @ D @ U.T
+    T[:3, 3] = cq - T[:3, :3] @ cp
+    return T
+
+
+def ransac_motions(p: np.ndarray, q: np.ndarray, thr: float, min_inliers: int = 12, max_motions: int = 8,
+                   iters: int = 2000, seed: int = 0) -> list[tuple[np.ndarray, int]]:
+    """Sequential RANSAC of rigid motions on correspondences (n, 3) p -> (n, 3) q.
+
+    Returns [(T (4, 4), n_inliers)], strongest first; each consensus set leaves the pool before the next.
+    """
+    rng = np.random.default_rng(seed)
+    rem = np.arange(len(p))
+    out = []
+    while len(out) < max_motions and len(rem) >= max(3, min_inliers):
+        best_n, best_in = 0, None
+        for _ in range(iters):
+            s = rng.choice(rem, 3, replace=False)
+            if np.linalg.norm(np.cross(p[s[1]] - p[s[0]], p[s[2]] - p[s[0]])) < thr * thr:
+                continue  # nearly collinear: the rotation about their line is free
+            T = kabsch(p[s], q[s])
+            inl = rem[np.linalg.norm(transform_points(T, p[rem]) - q[rem], axis=1) < thr]
+            if len(inl) > best_n:
+                best_n, best_in = len(inl), inl
+        if best_in is None or best_n < min_inliers:
+            break
+        T = kabsch(p[best_in], q[best_in])
+        inl = rem[np.linalg.norm(transform_points(T, p[rem]) - q[rem], axis=1) < thr]
+        if len(inl) >= 3:
+            T = kabsch(p[inl], q[inl])
+        out.append((T, int(len(inl))))
+        rem = np.setdiff1d(rem, inl)
+    return out
+
+
+def feature_motions(images_s, moved_s_pix: np.ndarray, images_e, moved_e_pix: np.ndarray,
+                    T_start_from_end: np.ndarray, voxel: float, seed: int = 0) -> list[tuple[np.ndarray, int]]:
+    """Candidate part motions (start -> end, start world) from SIFT correspondences between the moved
+    pixels of the two states (see above). Returns [(T, n_inliers)]."""
+    Ps, Ds = lift_keypoints(images_s, moved_s_pix, np.eye(4))
+    Pe, De = lift_keypoints(images_e, moved_e_pix, T_start_from_end)
+    a, b = match_keypoints(Ps, Ds, Pe, De, min_sep=4 * voxel)
+    if len(a) < 3:
+        return []
+    return ransac_motions(Ps[a], Pe[b], thr=3 * voxel, seed=seed)

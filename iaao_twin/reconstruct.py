@@ -45,6 +45,9 @@ class ReconstructConfig:
     max_parts: int = field(default=12, metadata={"help": "most moving parts to look for"})
     min_confidence: float = field(default=0.5, metadata={
         "help": "joints below this confidence are flagged in twin.json notes and the summary"})
+    features: bool = field(default=True, metadata={
+        "help": "part motions from SIFT correspondences across the states (use --no-features for "
+                "untextured objects to go straight to the shape-prior search)"})
     seed: int = field(default=0, metadata={"help": "random seed (subsampling, RANSAC)"})
     json: bool = field(default=False, metadata={"help": "print a machine-readable summary (JSON)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
@@ -177,8 +180,14 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     with timer("moving_parts"):
         moved_s = moving_parts.moved_mask(S.points, Q, data["end"].images, np.linalg.inv(G), tau, margin)
         moved_e = moving_parts.moved_mask(Q, S.points, data["start"].images, np.eye(4), tau, margin)
+        hyps = []
+        if cfg.features and moved_s.any() and moved_e.any():
+            fm = part_motion.feature_motions(data["start"].images, _moved_pixels(data["start"], moved_s),
+                                             data["end"].images, _moved_pixels(data["end"], moved_e), G, voxel,
+                                             seed=cfg.seed)
+            hyps = [T for T, _ in fm]
         found = moving_parts.split_moving(S.points, S.normals, moved_s, Q, Qn, moved_e, voxel, min_points,
-                                          cfg.max_parts, cfg.seed)
+                                          cfg.max_parts, cfg.seed, hypotheses=hyps)
     with timer("part_motion"):
         motions = [np.eye(4)]
         for p in found:
@@ -259,6 +268,15 @@ def _fit_joints(P, Pn, lab_s, Q, lab_e, motions, parents, voxel, cfg, notes):
     if not joints:
         notes.append("no articulated part found: the object is one rigid body in both states")
     return joints, names
+
+
+def _moved_pixels(sd: StateData, moved: np.ndarray) -> np.ndarray:
+    """(V, H, W) bool: pixels whose sample fused into a moved Gaussian."""
+    V, H, W = sd.images.depth_m.shape
+    out = np.zeros(V * H * W, dtype=bool)
+    sel = moved[sd.pixel_to_gauss]
+    out[sd.samples.view[sel].astype(np.int64) * H * W + sd.samples.pixel[sel]] = True
+    return out.reshape(V, H, W)
 
 
 def _pixel_labels(sd: StateData, labels: np.ndarray) -> list[np.ndarray]:
