@@ -17,6 +17,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -189,14 +190,25 @@ def _wait(proc: subprocess.Popen, timeout_s: float) -> tuple[int, int]:
         time.sleep(0.05)
 
 
+_EXC_LINE = re.compile(r"^[A-Za-z_][\w.]*(: .*)?$")
+
+
 def _error_line(log: Path, rc: int, timeout_s: float) -> str:
+    """The line that says why a stage failed: its `error:` line, else the exception of its traceback."""
     if rc == 124:
         return f"timed out after {timeout_s:.0f} s"
-    lines = [ln.strip() for ln in log.read_text(errors="replace").splitlines() if ln.strip()]
-    errs = [ln for ln in lines if ln.startswith("error:") or "Error" in ln.split(":")[0]]
+    raw = log.read_text(errors="replace").splitlines()
+    lines = [ln.strip() for ln in raw if ln.strip()]
+    errs = [ln for ln in lines if ln.startswith("error:") or ln.startswith("iaao-twin: error:")]
     if errs:
         return errs[-1]
-    return (lines[-1] if lines else f"exit code {rc}") + f" (exit code {rc})"
+    tb = [i for i, ln in enumerate(raw) if "Traceback (most recent call last)" in ln]
+    if tb:
+        # the exception line is the first unindented line after the traceback's frames
+        exc = [ln for ln in raw[tb[-1] + 1:] if ln and not ln[0].isspace() and _EXC_LINE.match(ln)]
+        if exc:
+            return f"{exc[0]} (exit code {rc})"
+    return (lines[-1] if lines else "no output") + f" (exit code {rc})"
 
 
 def _child_env(jobs: int) -> dict[str, str]:

@@ -158,3 +158,15 @@ def test_small_bench_end_to_end(tmp_path, monkeypatch):
     assert (s["n_matched"], s["n_missing"], s["n_extra"]) == (2, 0, 0)
     for k in ("axis_ang", "axis_pos", "part_motion", "cd_s", "cd_m", "cd_w"):
         assert s[k] == pytest.approx(0.0, abs=1e-6), k
+
+
+def test_error_line_of_a_failed_stage(tmp_path):
+    from iaao_twin.bench import _error_line
+
+    log = tmp_path / "x.log"
+    log.write_text("step:  50%|#####     | 1/2\rstep:  50%|#####     | 1/2Traceback (most recent call last):\n"
+                   '  File "x.py", line 3, in <module>\n    f()\nValueError: bad mesh\n\rstep: 50%')
+    assert _error_line(log, 1, 10) == "ValueError: bad mesh (exit code 1)"
+    log.write_text("working\nerror: capture folder /x not found\n")
+    assert _error_line(log, 2, 10) == "error: capture folder /x not found"
+    assert _error_line(log, 124, 10) == "timed out after 10 s"
