@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+import sys
 from pathlib import Path
 
 from .defaults import FOV_DEG, MISALIGN_DEFAULT_DEG, MISALIGN_TRANSLATION_FRACTION, RESOLUTION, VIEWS
@@ -82,7 +84,15 @@ def run(args) -> int:
         print(list_scenes_text())
         return 0
     from .capture import capture, summary
+    from .renderer import RendererUnavailable
 
-    out = capture(config_from_args(args))
+    try:
+        out = capture(config_from_args(args))
+    except RendererUnavailable as e:
+        # SAPIEN segfaults at interpreter shutdown after a failed device initialisation (seen with
+        # sapien 3.0.3), which would turn exit code 2 into -11: print the error and leave at once.
+        print(f"error: {e}", file=sys.stderr, flush=True)
+        sys.stdout.flush()
+        os._exit(2)
     print(summary(out))
     return 0

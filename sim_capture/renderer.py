@@ -34,6 +34,11 @@ SETUP_HINT = ("run `bash scripts/setup.sh` as root (it installs libvulkan1 and M
 R_GL_ENTITY = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]])
 
 
+class RendererUnavailable(UserError):
+    """SAPIEN could not open a Vulkan device. After this, SAPIEN can crash at interpreter exit, so the CLI
+    leaves with os._exit (see cli_capture.run)."""
+
+
 @dataclass
 class VulkanChoice:
     icd: str | None  # VK_ICD_FILENAMES value, or None for the system default (GPU driver)
@@ -120,7 +125,7 @@ class Renderer:
         try:
             self.scene = sapien.Scene()
         except Exception as e:  # RuntimeError "failed to find a rendering device" and similar
-            raise UserError(f"SAPIEN found no usable Vulkan device ({str(e).splitlines()[0]}) with "
+            raise RendererUnavailable(f"SAPIEN found no usable Vulkan device ({str(e).splitlines()[0]}) with "
                             f"{self.vulkan.reason}; SAPIEN 3 needs an NVIDIA driver or Mesa >= 25 lavapipe "
                             f"(installed Mesa: {_mesa_version() or 'none'}): {SETUP_HINT}") from e
         self.scene.set_ambient_light([0.35, 0.35, 0.35])
