@@ -57,7 +57,7 @@ class Proposals:
     (8 bins each, each channel sums to 1), extents (k, 3) robust PCA extents in metres (5-95 percentile
     spread, descending), point_counts (k,) input points per proposal.
     descriptors (k, 27) = [color_hists, extents]: what association compares.
-    view_segments : per used view, (H, W) int16 segment ids of the mask generator (-1 = none);
+    view_segments : per used view, (H, W) int32 segment ids of the mask generator (-1 = none);
     segment_proposal : per used view, (n_segments,) proposal of each segment (-1 = dropped).
     """
 
@@ -92,7 +92,7 @@ class _Views:
     """Per used view: full-resolution segments, and a strided lookup grid of depth and segments."""
 
     index: list[int]
-    segments: list[np.ndarray]
+    segments: np.ndarray  # (F, H, W) int32 segment ids of the used views
     lookup_depth: list[np.ndarray]
     lookup_seg: list[np.ndarray]
     mask_offset: np.ndarray  # (F + 1,) global id of each view's first mask; last = total
@@ -135,7 +135,7 @@ def build_proposals(state: CaptureState, points_world: np.ndarray, point_view: n
     t2 = time.perf_counter()
     props = _describe(P, colors, labels, n_prop, seed)
     props.views = views.index
-    props.view_segments = views.segments
+    props.view_segments = list(views.segments)
     props.segment_proposal = [mask_prop[views.mask_offset[j]:views.mask_offset[j + 1]]
                               for j in range(len(views.index))]
     props.timings = {"masks_s": t1 - t0, "clustering_s": t2 - t1, "describe_s": time.perf_counter() - t2}
@@ -153,14 +153,15 @@ def _segment_views(state: CaptureState, reader: ViewReader, gen, cfg: Clustering
         index = list(range(F))
     s = max(1, int(np.ceil(max(state.w, state.h) / cfg.lookup_size)))
     rows, cols = np.arange(s // 2, state.h, s), np.arange(s // 2, state.w, s)
-    segs, depths, lsegs, counts = [], [], [], []
-    for i in tqdm(index, desc=f"masks {state.name}", disable=not progress, leave=False):
+    segs = np.empty((len(index), state.h, state.w), dtype=np.int32)
+    depths, lsegs, counts = [], [], []
+    for j, i in enumerate(tqdm(index, desc=f"masks {state.name}", disable=not progress, leave=False)):
         depth = reader.depth_m(i)
         seg = np.asarray(gen(reader.rgb(i), depth, state.K_cv, reader.mask(i)), dtype=np.int32)
         if seg.shape != depth.shape:
             raise ValueError(f"mask generator returned {seg.shape} for a {depth.shape} view")
         seg = _compact(seg)
-        segs.append(seg.astype(np.int16 if seg.max(initial=0) < 32767 else np.int32))
+        segs[j] = seg
         depths.append(depth[np.ix_(rows, cols)])
         lsegs.append(seg[np.ix_(rows, cols)])
         counts.append(int(seg.max(initial=-1)) + 1)
@@ -325,7 +326,7 @@ def _own_mask_labels(views: _Views, mask_prop, point_view, point_pixel, W) -> np
     if len(sel) == 0:
         return out
     v, u = np.divmod(point_pixel[sel], W)
-    seg = np.stack(views.segments)[jv[sel], v, u].astype(np.int64)
+    seg = views.segments[jv[sel], v, u].astype(np.int64)
     ok = seg >= 0
     out[sel[ok]] = mask_prop[seg[ok] + views.mask_offset[jv[sel[ok]]]]
     return out
