@@ -508,8 +508,8 @@ def failures_table(runs: list[dict[str, Any]]) -> str:
             st = (r.get("stages") or {}).get(s, {})
             err = (st.get("error") or r.get("error") or "").replace("|", "\\|")
             rows.append([r["run_id"], s, err, st.get("log", "")])
-        if r.get("skipped_stages") and not r.get("failed_stages"):
-            rows.append([r["run_id"], ",".join(r["skipped_stages"]), "skipped", ""])
+        if r.get("skipped_stages"):
+            rows.append([r["run_id"], ",".join(r["skipped_stages"]), "skipped: a stage it needs failed", ""])
     return markdown_table(["Run", "Stage", "Error", "Log"], rows) if rows else "No failures."
 
 
