@@ -583,7 +583,7 @@ def plot_times(runs: list[dict[str, Any]], path: Path) -> None:
     ax.set_yticks(range(len(ids)), ids, fontsize=8)
     ax.invert_yaxis()
     ax.set_xlabel("wall seconds")
-    ax.legend(fontsize=8, loc="lower right")
+    ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     ax.set_title("time per stage")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
