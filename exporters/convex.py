@@ -246,6 +246,7 @@ def decompose_meshes(meshes: list[trimesh.Trimesh], settings: ConvexSettings, jo
                      progress: bool = True) -> tuple[list[list[trimesh.Trimesh]], DecompositionStats]:
     """Convex hulls of each mesh (same frame as the mesh), from the cache or CoACD in parallel processes.
 
+    jobs: worker processes (None or 0: one per core); 1 runs in this process.
     Returns (hulls per mesh, statistics).
     """
     from tqdm import tqdm
@@ -255,9 +256,11 @@ def decompose_meshes(meshes: list[trimesh.Trimesh], settings: ConvexSettings, jo
     todo = [i for i, r in enumerate(results) if r is None]
     stats = DecompositionStats(n_meshes=len(meshes), n_cached=len(meshes) - len(todo))
     if todo:
+        in_process = jobs == 1  # only on request: CoACD/open3d would start OpenMP threads in this process,
+        # and a later fork of a process with live OpenMP threads can hang
         jobs = max(1, min(jobs or os.cpu_count() or 1, len(todo)))
         bar = tqdm(total=len(todo), desc="convex decomposition", unit="part", disable=not progress)
-        if jobs == 1:
+        if in_process:
             computed = {}
             for i in todo:
                 computed[i] = _decompose_uncached(meshes[i].vertices, meshes[i].faces, settings)
