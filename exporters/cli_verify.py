@@ -6,7 +6,7 @@ import argparse
 
 from iaao_twin.config_cli import add_dataclass_arguments, dataclass_from_args
 
-from .verify import VerifyConfig
+from .settings import VerifyConfig
 
 HELP = "verify an exported twin in MuJoCo: loads, kinematics, joint sweeps, depth/mask agreement with a capture"
 

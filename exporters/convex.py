@@ -20,24 +20,12 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+from .settings import ConvexSettings
+
 CACHE_VERSION = "5"
 MAX_PIECES = 64  # more connected pieces than this: treated as a surface soup (voxel remesh)
 
 
-@dataclass(frozen=True)
-class ConvexSettings:
-    threshold: float = 0.08  # CoACD concavity threshold (smaller = more, tighter hulls)
-    max_hulls: int = 12  # upper bound on hulls per part (-1 = no bound)
-    voxel_resolution: int = 40  # voxels along the longest side for the watertight remesh
-    target_faces: int = 1000  # faces after simplification, before CoACD
-    max_hull_vertices: int = 64  # vertices per hull (MuJoCo collides faster with small hulls)
-    # CoACD search effort, well below its defaults (resolution 2000, nodes 20, iterations 150, depth 3):
-    # on a 2-core CPU the defaults took 18-70 s for one cabinet body, these 1.6-8.5 s
-    sample_resolution: int = 500
-    mcts_nodes: int = 10
-    mcts_iterations: int = 20
-    mcts_max_depth: int = 2
-    seed: int = 0
 
 
 def cache_dir() -> Path:

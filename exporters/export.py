@@ -16,11 +16,7 @@ from iaao_twin import __version__
 from iaao_twin.errors import UserError
 from iaao_twin.fsutil import atomic_output_dir, atomic_subdirs, write_json
 
-from .convex import ConvexSettings, decompose_meshes
-from .mass import DEFAULT_DENSITY, inertial_from_hulls
-from .mjcf_writer import MjcfOptions, write_mjcf
-from .robot_model import MeshGeom, Robot, Shape
-from .urdf_writer import write_urdf
+from .settings import DEFAULT_DENSITY, ConvexSettings
 
 
 @dataclass
@@ -73,8 +69,12 @@ class ExportResult:
     notes: list[str]
 
 
-def add_collisions(robot: Robot, link_meshes: dict, cfg: ExportConfig) -> tuple[int, int]:
+def add_collisions(robot, link_meshes: dict, cfg: ExportConfig) -> tuple[int, int]:
     """Decompose each link's mesh, attach the hulls as collision shapes and the inertial; (hulls, cached)."""
+    from .convex import decompose_meshes
+    from .mass import inertial_from_hulls
+    from .robot_model import MeshGeom, Shape
+
     names = [n for n in link_meshes if link_meshes[n] is not None]
     hulls_per_link, stats = decompose_meshes([link_meshes[n] for n in names], cfg.convex_settings(),
                                              jobs=cfg.jobs or None, progress=cfg.progress)
@@ -92,6 +92,8 @@ def export_twin(cfg: ExportConfig) -> ExportResult:
     import yourdfpy
 
     from .from_twin import twin_to_links
+    from .mjcf_writer import MjcfOptions, write_mjcf
+    from .urdf_writer import write_urdf
 
     cfg.check()
     if cfg.twin is None:
@@ -138,6 +140,7 @@ def export_twin(cfg: ExportConfig) -> ExportResult:
 def export_asset(cfg: ExportConfig) -> ExportResult:
     """Convert a PartNet-Mobility folder to OUT/model.xml + scene.xml + meshes/ (atomically)."""
     from .from_urdf import robot_from_urdf
+    from .mjcf_writer import MjcfOptions, write_mjcf
 
     cfg.check()
     if cfg.output is None:

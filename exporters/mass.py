@@ -6,8 +6,8 @@ import numpy as np
 import trimesh
 
 from .robot_model import Inertial
+from .settings import DEFAULT_DENSITY  # noqa: F401  (re-exported)
 
-DEFAULT_DENSITY = 600.0  # kg/m^3: between soft wood (~500) and plastic (~900)
 MIN_MASS = 1e-3  # kg; a link without volume (helper link) gets this tiny mass so MuJoCo accepts it
 MIN_INERTIA = 1e-7  # kg m^2
 

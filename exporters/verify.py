@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -19,19 +18,14 @@ from iaao_twin.fsutil import read_json, write_json
 from iaao_twin.joints import Joint
 from iaao_twin.twin_format import load_twin
 
+from .settings import VerifyConfig
+
 KINEMATICS_TOL_REL = 1e-5  # FK pose error (translation) below 1e-5 x object diagonal passes
 KINEMATICS_TOL_DEG = 1e-3
 GT_ROTATION_TOL_DEG = 1.0  # part motion vs ground truth: rotation error below 1 degree ...
 GT_TRANSLATION_TOL_REL = 0.01  # ... and part-centroid error below 1% of the object diagonal
 
 
-@dataclass
-class VerifyConfig:
-    twin: Path = field(metadata={"help": "twin folder exported with `iaao-twin export`", "positional": True})
-    capture: Path | None = field(default=None, metadata={
-        "help": "capture folder to compare rendered depth and masks with (and gt/ when present)"})
-    views: int = field(default=0, metadata={"help": "views per state used in the comparison (0: all)"})
-    progress: bool = field(default=True, metadata={"help": "show progress", "cli": False})
 
 
 def _rot_deg(R: np.ndarray) -> float:
