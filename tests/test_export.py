@@ -206,3 +206,22 @@ def test_nested_joint_chain_fk(tmp_path):
 
     r = verify(VerifyConfig(twin=twin, progress=False))
     assert r["kinematics"]["pass"] and r["load"]["pass"]
+
+
+def test_contact_exclusion_frees_an_overlapping_drawer(tmp_path):
+    """Voxel-remeshed (slightly inflated, like reconstructed) parts overlap the carcass: without the
+    parent/child exclusions MuJoCo jams the drawer, with them it sweeps its whole range."""
+    import re
+
+    from exporters.sweep import sweep_model
+    from test_export_fixtures import box_cabinet_meshes
+
+    meshes = {k: watertight_remesh(m, 40) for k, m in box_cabinet_meshes().items()}
+    twin = write_box_twin(tmp_path / "twin", meshes=meshes)
+    export_twin(ExportConfig(twin=twin, coacd_threshold=0.2, max_hulls=8, progress=False))
+    xml = (twin / "mjcf" / "model.xml").read_text()
+    (twin / "mjcf" / "no_exclude.xml").write_text(re.sub(r"\s*<exclude [^>]*/>", "", xml))
+    ok = {j["joint"]: j for j in sweep_model(twin / "mjcf" / "model.xml")["joints"]}
+    jammed = {j["joint"]: j for j in sweep_model(twin / "mjcf" / "no_exclude.xml")["joints"]}
+    assert ok["drawer_slide"]["pass"] and ok["drawer_slide"]["swept_fraction"] > 0.97
+    assert jammed["drawer_slide"]["swept_fraction"] < 0.5 and not jammed["drawer_slide"]["pass"]
