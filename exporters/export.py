@@ -131,6 +131,8 @@ def export_twin(cfg: ExportConfig) -> ExportResult:
                 "n_hulls": n_hulls, "n_cached": n_cached, "timings": timings, "notes": notes}
         write_json(tmp / "urdf" / "export.json", meta)
         write_json(tmp / "mjcf" / "export.json", meta)
+    for stale in ("verify.json", "verify_depth_residual.png"):  # they described the previous export
+        (twin_dir / stale).unlink(missing_ok=True)
     return ExportResult(urdf=twin_dir / "urdf" / "model.urdf", mjcf=twin_dir / "mjcf" / "model.xml",
                         scene=twin_dir / "mjcf" / "scene.xml", n_links=len(tl.robot.links),
                         n_joints=len(tl.robot.joints), n_hulls=n_hulls, n_cached=n_cached, timings=timings,
