@@ -44,6 +44,11 @@ class GeometricMaskGenerator:
     color_delta_e: float = 12.0  # CIELAB difference between neighbours that is a colour edge
     min_pixels: int = 12  # segments smaller than this (on the work grid) are dropped and regrown
     grow_iters: int = 4  # label growth into boundary pixels, never across depth steps
+    # Sensor noise: with neither option below, 1.5 mm-at-1 m depth noise shattered a view into ~25
+    # pieces. Smoothing normals (default) kept proposals pure on clean and noisy captures alike; the
+    # block median also calms noise but blurred a door/body crease more (cabinet purity 0.994 -> 0.95).
+    smooth_normals: bool = True  # average normals over 3x3 grid neighbours before judging creases
+    block_median: bool = False  # work-grid depth = median of each block's valid depths (else a sample)
 
     def __call__(self, rgb: np.ndarray, depth_m: np.ndarray, K_cv: np.ndarray,
                  object_mask: np.ndarray | None = None) -> np.ndarray:
@@ -52,17 +57,25 @@ class GeometricMaskGenerator:
         s = max(1, int(np.ceil(max(H, W) / self.work_size)))
         rows = np.arange(s // 2, H, s)
         cols = np.arange(s // 2, W, s)
-        z = depth_m[np.ix_(rows, cols)].astype(np.float32)
-        valid = np.isfinite(z) & (z > 0)
-        if object_mask is not None:
-            valid &= np.asarray(object_mask, dtype=bool)[np.ix_(rows, cols)]
-        z = np.where(valid, z, np.float32(0))
-        X = _camera_points(z, rows, cols, K_cv)
+        if self.block_median and s > 1:
+            z = _block_median_depth(depth_m, object_mask, s, len(rows), len(cols))
+            # a block's median sits at the block centre: pixel coordinate s*j + s/2 (centres at +0.5)
+            X = _camera_points(z, rows - s // 2 + s / 2 - 0.5, cols - s // 2 + s / 2 - 0.5, K_cv)
+            valid = z > 0
+        else:
+            z = depth_m[np.ix_(rows, cols)].astype(np.float32)
+            valid = np.isfinite(z) & (z > 0)
+            if object_mask is not None:
+                valid &= np.asarray(object_mask, dtype=bool)[np.ix_(rows, cols)]
+            z = np.where(valid, z, np.float32(0))
+            X = _camera_points(z, rows, cols, K_cv)
         footprint = z * s / K_cv[0, 0]
         lab = _lab(_block_mean(rgb, s, len(rows), len(cols)))
         steps = {ax: self._depth_steps(z, footprint, valid, ax) for ax in (0, 1)}
         ok = {ax: _pairs_valid(valid, ax) & ~steps[ax] for ax in (0, 1)}
         N = _normals(X, ok[1], ok[0])
+        if self.smooth_normals:
+            N = _smooth_normals(N, valid)
         cuts = {}
         for ax in (0, 1):
             a, b = _pair_slices(ax)
@@ -181,6 +194,34 @@ def _block_mean(rgb, s, h, w):
     rows = np.ascontiguousarray(x).reshape(h, s, w * s * 3).sum(axis=1, dtype=np.uint32)
     blocks = rows.reshape(h, w, s, 3).sum(axis=2, dtype=np.uint32)
     return blocks.astype(np.float32) / np.float32(255 * s * s)
+
+
+def _block_median_depth(depth_m, object_mask, s, h, w):
+    """(h, w) float32: median of the valid (object) depths of each s x s block; 0 where fewer than half
+    of the block's pixels are valid (a block on the silhouette takes the majority side)."""
+    H, W = depth_m.shape
+    d = np.where(np.isfinite(depth_m) & (depth_m > 0), depth_m, 0).astype(np.float32)
+    if object_mask is not None:
+        d = np.where(object_mask, d, 0)
+    pad = ((0, max(0, h * s - H)), (0, max(0, w * s - W)))
+    d = np.pad(d[: h * s, : w * s], pad)
+    blocks = d.reshape(h, s, w, s).transpose(0, 2, 1, 3).reshape(h, w, s * s)
+    blocks = np.sort(blocks, axis=-1)  # zeros (invalid) first
+    n_valid = np.count_nonzero(blocks, axis=-1)
+    pick = s * s - n_valid + n_valid // 2
+    z = np.take_along_axis(blocks, np.minimum(pick, s * s - 1)[..., None], axis=-1)[..., 0]
+    return np.where(n_valid * 2 >= s * s, z, np.float32(0))
+
+
+def _smooth_normals(N, valid):
+    """3x3 mean of the valid neighbours' normals, renormalised; unknown (zero) normals stay zero."""
+    known = valid & (np.einsum("...i,...i->...", N, N) > 0.25)
+    w = ndimage.uniform_filter(known.astype(np.float32), size=3)
+    S = np.stack([ndimage.uniform_filter(np.where(known, N[..., a], 0), size=3) for a in range(3)], -1)
+    norm = np.linalg.norm(S, axis=-1, keepdims=True)
+    out = np.divide(S, norm, out=np.zeros_like(S), where=(norm > 1e-6) & (w[..., None] > 0))
+    out[~known] = 0
+    return out
 
 
 def _lab(rgb01):

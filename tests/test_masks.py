@@ -160,3 +160,19 @@ def test_empty_depth_and_bad_shapes():
         gen(rgb[:10], np.ones((H, W), np.float32), K, None)
     with pytest.raises(ValueError, match="object_mask"):
         gen(rgb, np.ones((H, W), np.float32), K, np.ones((3, 3), bool))
+
+
+def test_depth_noise_does_not_shatter_the_masks():
+    # 1 cm depth noise on a 19 mm pixel footprint tilts raw normals by tens of degrees
+    boxes = two_boxes()
+    vw = render(boxes, ring_poses(8)[1])
+    noisy = vw.depth_m + np.random.default_rng(0).normal(0, 0.01, vw.depth_m.shape).astype(np.float32)
+    noisy[vw.ids < 0] = 0
+    counts = {}
+    for smooth in (False, True):
+        seg = GeometricMaskGenerator(smooth_normals=smooth)(vw.rgb, noisy, K, vw.ids >= 0)
+        assert _purity(seg, vw.ids) > 0.97
+        counts[smooth] = len(np.unique(seg[seg >= 0]))
+        covered = (seg[vw.ids >= 0] >= 0).mean()
+    assert counts[True] <= 3 and covered > 0.95
+    assert counts[False] > counts[True]
