@@ -42,13 +42,16 @@ def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
 
 
 def icp(src_pts, src_nrm, dst_pts, dst_nrm, init: np.ndarray, max_dist: float, iters: int = 30,
-        min_cos: float = 0.3, tree: cKDTree | None = None, k: int = 4) -> np.ndarray:
+        min_cos: float = 0.3, tree: cKDTree | None = None, k: int = 4, yaw_only: bool = False,
+        fix_z: bool = False) -> np.ndarray:
     """Point-to-plane ICP of (n, 3) src onto (m, 3) dst from `init`; returns (4, 4) src -> dst.
 
     Correspondences must agree in normal direction (cos > min_cos): the front face of a thin door must
     not match its back face, which open3d's ICP cannot rule out. Each point takes the nearest of its k
     nearest neighbours within max_dist with a compatible normal; residuals are weighted with a Tukey
-    kernel of width max_dist. Normals: (n, 3) / (m, 3) unit, facing the cameras.
+    kernel of width max_dist. Normals: (n, 3) / (m, 3) unit, facing the cameras. yaw_only: the update
+    turns about world z only (an object moved on the ground; thin slabs of vertical walls leave tilts free);
+    fix_z also keeps the height (support slab onto support slab: both stand on the same ground).
     """
     T = np.asarray(init, dtype=float).copy()
     tree = tree if tree is not None else cKDTree(dst_pts)
@@ -74,8 +77,11 @@ def icp(src_pts, src_nrm, dst_pts, dst_nrm, init: np.ndarray, max_dist: float, i
         r = np.einsum("nc,nc->n", ps - q, nq)
         w = np.clip(1 - (r / max_dist) ** 2, 0, None) ** 2  # Tukey biweight
         A = np.concatenate([np.cross(ps, nq), nq], axis=1)
-        H = (A * w[:, None]).T @ A + 1e-9 * np.eye(6)
-        x = np.linalg.solve(H, -(A * w[:, None]).T @ r)
+        cols = ([2, 3, 4] if fix_z else [2, 3, 4, 5]) if yaw_only else list(range(6))
+        A = A[:, cols]
+        H = (A * w[:, None]).T @ A + 1e-9 * np.eye(len(cols))
+        x = np.zeros(6)
+        x[cols] = np.linalg.solve(H, -(A * w[:, None]).T @ r)
         dT = np.eye(4)
         dT[:3, :3] = Rotation.from_rotvec(x[:3]).as_matrix()
         dT[:3, 3] = x[3:]
@@ -148,7 +154,7 @@ def yaw_hypotheses(sup_s: np.ndarray, sup_e: np.ndarray, step_deg: float = 15.0)
 
 def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e: np.ndarray,
                  voxel: float, gravity: bool = True, seed: int = 0, max_points: int = 3000,
-                 max_tilt_deg: float = 10.0) -> AlignResult:
+                 max_tilt_deg: float = 10.0, tie: float = 0.03) -> AlignResult:
     """Find T_start_from_end locked on the base (see the module docstring).
 
     pts_s, nrm_s : (n, 3) start-state points and normals; pts_e, nrm_e : (m, 3) end-state ones.
@@ -189,25 +195,29 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
         # support onto support: the end's lowest slab must land on the start's lowest slab
         return inlier_fraction(ce[sup_e], T, tree_sup, 2 * coarse) + 0.5 * allf
 
-    best, best_score = None, -1.0
+    scored = []
     for k, T0 in enumerate(hyps):
         T = T0
         if gravity and k <= n_yaw:
             # support slab onto support slab first: a large moving part cannot pull it away
             for dist in (6 * coarse, 2 * coarse):
-                T = icp(ce[sup_e], cne[sup_e], cs[sup_s], cns[sup_s], T, max_dist=dist, iters=15)
+                T = icp(ce[sup_e], cne[sup_e], cs[sup_s], cns[sup_s], T, max_dist=dist, iters=15,
+                        yaw_only=True, fix_z=True)
         else:
             for dist in (6 * coarse, 2 * coarse):
-                T = icp(ce, cne, cs, cns, T, max_dist=dist, iters=15)
-        T = icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10)
-        sc = score(T)
-        if sc > best_score:
-            best, best_score = T, sc
+                T = icp(ce, cne, cs, cns, T, max_dist=dist, iters=15, yaw_only=gravity)
+        T = icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10, yaw_only=gravity)
+        scored.append((score(T), T))
+    # near ties go to the smallest rotation: a symmetric body (a plain box) turned by 180 degrees fits as
+    # well as the right alignment, and cameras usually share the object's frame up to a small motion
+    top = max(sc for sc, _ in scored)
+    near = [T for sc, T in scored if sc >= top - tie]
+    best = min(near, key=lambda T: np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
     # fine: many points, tightening tolerance (the robust kernel leaves moved parts out)
     step = max(1, len(pts_e) // (4 * max_points))
     T = best
     for k in (3.0, 1.5):
-        T = icp(pts_e[::step], nrm_e[::step], pts_s, nrm_s, T, max_dist=k * voxel, iters=30)
+        T = icp(pts_e[::step], nrm_e[::step], pts_s, nrm_s, T, max_dist=k * voxel, iters=30, yaw_only=gravity)
     d, _ = tree.query(pts_e @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau)
     ok = np.isfinite(d)
     sup_full = support_mask(pts_e)

@@ -114,11 +114,10 @@ def split_moving(ps: np.ndarray, ns: np.ndarray, moved_s: np.ndarray, qe: np.nda
     rem_s, rem_e = np.flatnonzero(moved_s), np.flatnonzero(moved_e)
     eps, tau = 2.5 * voxel, 2.0 * voxel
     parts: list[MovingPart] = []
-    if hypotheses:
-        parts, rem_s, rem_e = _parts_from_hypotheses(hypotheses, ps, ns, rem_s, qe, ne, rem_e, voxel,
-                                                     min_points, max_parts)
-        if parts:
-            return reassign(parts, ps, ns, moved_s, qe, ne, moved_e, voxel, min_points)
+    parts, rem_s, rem_e = _parts_from_hypotheses(hypotheses or [], ps, ns, rem_s, qe, ne, rem_e, voxel,
+                                                 min_points, max_parts)
+    if parts:
+        return reassign(parts, ps, ns, moved_s, qe, ne, moved_e, voxel, min_points)
     while len(parts) < max_parts and len(rem_s) >= min_points and len(rem_e) >= min_points:
         cs = clusters(ps, rem_s, eps, min_points)
         ce = clusters(qe, rem_e, eps, min_points)
@@ -154,10 +153,13 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
     from .global_align import icp
 
     tau = 2.0 * voxel
-    hyps = list(hyps)
+    feats = list(hyps)
     parts: list[MovingPart] = []
-    while hyps and len(parts) < max_parts and len(rem_s) >= min_points and len(rem_e) >= min_points:
+    size = float(np.linalg.norm(np.ptp(np.concatenate([ps, qe]), axis=0)))
+    rng = np.random.default_rng(0)
+    while len(parts) < max_parts and len(rem_s) >= min_points and len(rem_e) >= min_points:
         tree = cKDTree(qe[rem_e])
+        hyps = feats + _swept(ps, ns, rem_s, qe, ne, rem_e, tree, voxel, size, min_points, rng)
         best = None
         for h, T0 in enumerate(hyps):
             a, _ = part_motion.inliers(ps[rem_s], ns[rem_s], qe[rem_e], ne[rem_e], T0, 1.5 * tau, tree)
@@ -174,7 +176,8 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
         if best is None:
             break
         score, h, T, S, E = best
-        hyps.pop(h)
+        if h < len(feats):
+            feats.pop(h)
         if len(S) < min_points or len(E) < min_points:
             continue
         same = _same_motion(parts, T, ps[S], tau)
@@ -186,6 +189,18 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             parts.append(MovingPart(T, S, E, int(score)))
         rem_s, rem_e = np.setdiff1d(rem_s, S), np.setdiff1d(rem_e, E)
     return parts, rem_s, rem_e
+
+
+def _swept(ps, ns, rem_s, qe, ne, rem_e, tree, voxel, size, min_points, rng, top: int = 6):
+    """The best few articulation-sweep hypotheses (part_motion.sweep_hypotheses) for the largest moved
+    start clusters, by coarse score on a sample of the remaining moved start points."""
+    out = []
+    for C in clusters(ps, rem_s, 2.5 * voxel, min_points)[:3]:
+        hyps = part_motion.sweep_hypotheses(ps[C], size, slide_step=max(2 * voxel, 0.005))
+        sub = rng.choice(len(C), min(600, len(C)), replace=False)
+        sc = part_motion.coarse_scores(hyps, ps[C[sub]], ns[C[sub]], tree, ne[rem_e], 3.0 * voxel)
+        out += [hyps[i] for i in np.argsort(-sc, kind="stable")[:top] if sc[i] > 0]
+    return out
 
 
 def reassign(parts: list[MovingPart], ps, ns, moved_s, qe, ne, moved_e, voxel: float, min_points: int,

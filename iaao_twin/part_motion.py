@@ -271,3 +271,49 @@ def feature_motions(images_s, moved_s_pix: np.ndarray, images_e, moved_e_pix: np
     if len(a) < 3:
         return []
     return ransac_motions(Ps[a], Pe[b], thr=3 * voxel, seed=seed)
+
+
+# --- articulation sweeps (objects without texture) ------------------------------------------------------
+# Without features, the motions that articulated parts make are enumerated instead: rotations about every
+# edge of the moved cluster's box (a hinge lies on an edge of the part) over a grid of angles, and slides
+# along the box axes over a grid of distances. Each is scored cheaply by how many sampled moved start points
+# land on moved end points with agreeing normals; the best few go on to ICP. The score counts explained
+# points, not a whole cluster's fit, so two flush doors in one cluster are found one after the other.
+
+
+def sweep_hypotheses(S: np.ndarray, size: float, angle_step_deg: float = 3.0, slide_step: float = 0.01
+                     ) -> list[np.ndarray]:
+    """(4, 4) start -> end candidates for a moved start cluster S (n, 3); size = the object's diagonal."""
+    centre, axes, half = obb_frame(S)
+    out = []
+    angles = np.deg2rad(np.arange(angle_step_deg, 180.0 + 1e-9, angle_step_deg))
+    angles = np.concatenate([angles, -angles])
+    for i in range(3):
+        a = axes[:, i]
+        j, k = [x for x in range(3) if x != i]
+        for sj in (-1, 1):
+            for sk in (-1, 1):
+                pivot = centre + axes[:, j] * sj * half[j] + axes[:, k] * sk * half[k]
+                out += [rotation_about(a, pivot, ang) for ang in angles]
+    dists = np.arange(slide_step, 0.8 * size, slide_step)
+    for a in axes.T:
+        for s in (-1, 1):
+            for dist in dists:
+                T = np.eye(4)
+                T[:3, 3] = s * dist * a
+                out.append(T)
+    return out
+
+
+def coarse_scores(hyps: list[np.ndarray], P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray,
+                  tau: float) -> np.ndarray:
+    """(h,) number of (n, 3) points P that each motion puts within tau of the tree's points with agreeing
+    normals (Qn (m, 3) the tree points' normals)."""
+    n = len(P)
+    H = np.stack(hyps)  # (h, 4, 4)
+    X = np.einsum("hij,nj->hni", H[:, :3, :3], P) + H[:, None, :3, 3]
+    Xn = np.einsum("hij,nj->hni", H[:, :3, :3], Pn)
+    d, j = tree.query(X.reshape(-1, 3), k=1, distance_upper_bound=tau)
+    ok = np.isfinite(d)
+    cos = np.einsum("nc,nc->n", Qn[np.where(ok, j, 0)], Xn.reshape(-1, 3))
+    return (ok & (cos > 0.5)).reshape(len(hyps), n).sum(1)
