@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    # open3d's and torch's idle OpenMP threads spin; on a busy 2-core machine that slowed TSDF integration
+    # ~100x. Must be set before libgomp loads, i.e. before any stage imports open3d.
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):
