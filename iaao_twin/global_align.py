@@ -5,9 +5,10 @@ large as the body (a laptop lid), so "the transform that aligns most points" can
 group. The base is chosen on a principle instead: with gravity (world z up, the object standing on the
 ground) the base is the rigid group that carries the support, i.e. the lowest slab of the object. Motion
 hypotheses come from a yaw grid (support-slab centroids give the translation) and from FPFH + RANSAC; each
-is refined with point-to-plane ICP and scored first by how well it aligns the support slabs of the two
-states, then by the fraction of all points it explains. Without the gravity prior the score is the
-fraction of points explained (the largest rigid group is the base).
+is refined with point-to-plane ICP (turning about z only, the slab height kept while slab meets slab) and
+scored first by how well it lands the end's support slab on the start's: the hypotheses within
+`support_gate` of the best one then compete on the fraction of all points they explain. Without the
+gravity prior the score is the fraction of points explained (the largest rigid group is the base).
 """
 
 from __future__ import annotations
@@ -154,7 +155,8 @@ def yaw_hypotheses(sup_s: np.ndarray, sup_e: np.ndarray, step_deg: float = 15.0)
 
 def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e: np.ndarray,
                  voxel: float, gravity: bool = True, seed: int = 0, max_points: int = 3000,
-                 max_tilt_deg: float = 10.0, tie: float = 0.03) -> AlignResult:
+                 max_tilt_deg: float = 10.0, tie: float = 0.0,
+                 support_gate: float = 0.1) -> AlignResult:
     """Find T_start_from_end locked on the base (see the module docstring).
 
     pts_s, nrm_s : (n, 3) start-state points and normals; pts_e, nrm_e : (m, 3) end-state ones.
@@ -186,14 +188,14 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     tree_sup = cKDTree(cs[sup_s])
 
     def score(T):
-        # fine tolerance: a coarse one cannot tell a flipped base from the right one
+        """(support, all): fractions of the end's support slab landing on the start's, and of all end points
+        explained (fine tolerance: a coarse one cannot tell a flipped base from the right one)."""
         allf = inlier_fraction(ce, T, tree, tau)
         if not gravity:
-            return allf
+            return 0.0, allf
         if T[2, 2] < np.cos(np.deg2rad(max_tilt_deg)):
-            return -1.0  # z stays up: the object stands on the ground in both states
-        # support onto support: the end's lowest slab must land on the start's lowest slab
-        return inlier_fraction(ce[sup_e], T, tree_sup, 2 * coarse) + 0.5 * allf
+            return -1.0, -1.0  # z stays up: the object stands on the ground in both states
+        return inlier_fraction(ce[sup_e], T, tree_sup, 2 * coarse), allf
 
     scored = []
     for k, T0 in enumerate(hyps):
@@ -208,10 +210,15 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
                 T = icp(ce, cne, cs, cns, T, max_dist=dist, iters=15, yaw_only=gravity)
         T = icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10, yaw_only=gravity)
         scored.append((score(T), T))
-    # near ties go to the smallest rotation: a symmetric body (a plain box) turned by 180 degrees fits as
-    # well as the right alignment, and cameras usually share the object's frame up to a small motion
-    top = max(sc for sc, _ in scored)
-    near = [T for sc, T in scored if sc >= top - tie]
+    # exact ties (a perfectly symmetric body) go to the smallest rotation; `tie` > 0 widens that, which
+    # only suits captures whose cameras share the object's frame (it would undo a real --misalign turn)
+    # the support decides which rigid group is the base (a lid larger than the body cannot win), then the
+    # points explained decide among the hypotheses that land the support (a near-square body turned by 90
+    # degrees lands its support slab about as well as the right alignment)
+    best_sup = max(sc[0] for sc, _ in scored)
+    gated = [(sc[1], T) for sc, T in scored if sc[0] >= best_sup - support_gate]
+    top = max(a for a, _ in gated)
+    near = [T for a, T in gated if a >= top - tie]
     best = min(near, key=lambda T: np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
     # fine: many points, tightening tolerance (the robust kernel leaves moved parts out)
     step = max(1, len(pts_e) // (4 * max_points))

@@ -3,7 +3,9 @@
 Stages run here: 1 Gaussians per state, 5 global alignment (base locked on the support), 6 moving-part
 discovery (free-space change detection + sequential rigid fitting), 7 per-part motion (3D), 8 joint
 models, 9 part meshes (part_mesh's TSDF over both states), 10 kinematic tree. Not yet wired in: stages 2-4
-(mask proposals, association) and the 2D-3D refinement of stage 7. Never reads CAPTURE/gt/.
+(mask proposals, association); the 2D-3D refinement of stage 7 is optional (--refine-2d3d). Part motions
+come from SIFT correspondences (sequential RANSAC) and articulation sweeps, refined with ICP. Never reads
+CAPTURE/gt/.
 """
 
 from __future__ import annotations
@@ -48,6 +50,9 @@ class ReconstructConfig:
     features: bool = field(default=True, metadata={
         "help": "part motions from SIFT correspondences across the states (use --no-features for "
                 "untextured objects to go straight to the shape-prior search)"})
+    refine_2d3d: bool = field(default=False, metadata={
+        "help": "refine each part's motion against the other state's depth/mask/colour images (torch); "
+                "off by default: measured to loosen ICP's fit on clean SAPIEN captures"})
     seed: int = field(default=0, metadata={"help": "random seed (subsampling, RANSAC)"})
     json: bool = field(default=False, metadata={"help": "print a machine-readable summary (JSON)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
@@ -205,6 +210,15 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         for k in range(1, len(motions)):
             sel = lab_s == k
             motions[k] = part_motion.refine_motion(S.points[sel], S.normals[sel], Q, Qn, motions[k], voxel)
+            if cfg.refine_2d3d and sel.any() and (lab_e == k).any():
+                from . import refine_2d3d
+
+                r = refine_2d3d.refine_motion_2d3d(motions[k], S.points[sel], S.colors[sel], Q[lab_e == k],
+                                                   E.colors[lab_e == k], data["start"].images,
+                                                   data["end"].images, G, voxel, seed=cfg.seed)
+                motions[k] = r.T
+                notes.append(f"part_{k}: 2D-3D refinement loss {r.loss_before:.4f} -> {r.loss_after:.4f} "
+                             f"({'kept' if r.accepted else 'rejected'})")
     with timer("kinematic_tree"):
         tree_parents = kinematic_tree.build_tree(S.points, lab_s, motions, voxel)
     with timer("joint_fit"):

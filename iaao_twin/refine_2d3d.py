@@ -29,6 +29,7 @@ class Refine2D3DConfig:
     w_depth: float = 1.0
     w_mask: float = 0.3
     w_color: float = 0.5
+    depth_scale_vox: float = 1.0  # robust scale of the depth residual, in voxels
     decay: float = 0.93  # learning-rate factor per step
 
 
@@ -122,7 +123,7 @@ class _Term:
             seen = inside & (d > 0) & (d > z - self.margin)
         w = seen.float()
         n = w.sum().clamp(min=1.0)
-        s = self.margin
+        s = self.cfg.depth_scale_vox * self.margin / 3.0
 
         def gm(x, scale):  # Geman-McClure: bounded, so wrong pixels cannot pull hard
             x2 = (x / scale) ** 2
