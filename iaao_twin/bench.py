@@ -177,17 +177,49 @@ def run_stage(args: list[str], log: Path, env: dict[str, str], timeout_s: float)
 def _wait(proc: subprocess.Popen, timeout_s: float) -> tuple[int, int]:
     """Wait for the child (killing it after timeout_s); (exit code, ru_maxrss in KB)."""
     deadline = time.monotonic() + timeout_s
-    while True:
-        pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
-        if pid:
-            proc.returncode = os.waitstatus_to_exitcode(status)
-            return proc.returncode, ru.ru_maxrss
-        if time.monotonic() > deadline:
-            proc.kill()
-            _, status, ru = os.wait4(proc.pid, 0)
+    try:
+        while True:
+            pid, status, ru = os.wait4(proc.pid, os.WNOHANG)
+            if pid:
+                proc.returncode = os.waitstatus_to_exitcode(status)
+                return proc.returncode, ru.ru_maxrss
+            if time.monotonic() > deadline:
+                _kill_tree(proc.pid)
+                _, status, ru = os.wait4(proc.pid, 0)
+                proc.returncode = -9
+                return 124, ru.ru_maxrss
+            time.sleep(0.05)
+    except BaseException:  # interrupted: never leave a stage running behind the bench
+        if proc.returncode is None:
+            _kill_tree(proc.pid)
+            os.wait4(proc.pid, 0)
             proc.returncode = -9
-            return 124, ru.ru_maxrss
-        time.sleep(0.05)
+        raise
+
+
+def _descendants(pid: int) -> list[int]:
+    """Child processes of `pid`, recursively (Linux /proc), e.g. a stage's worker pool."""
+    out = []
+    for task in Path(f"/proc/{pid}/task").glob("*"):
+        try:
+            kids = [int(k) for k in (task / "children").read_text().split()]
+        except (OSError, ValueError):
+            continue
+        for k in kids:
+            out += [k, *_descendants(k)]
+    return out
+
+
+def _kill_tree(pid: int) -> None:
+    """SIGKILL a stage's process and everything it started (its descendants first, so none is re-parented
+    and missed)."""
+    import signal
+
+    for p in [*reversed(_descendants(pid)), pid]:
+        try:
+            os.kill(p, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
 
 
 _EXC_LINE = re.compile(r"^[A-Za-z_][\w.]*(: .*)?$")
@@ -196,7 +228,7 @@ _EXC_LINE = re.compile(r"^[A-Za-z_][\w.]*(: .*)?$")
 def _error_line(log: Path, rc: int, timeout_s: float) -> str:
     """The line that says why a stage failed: its `error:` line, else the exception of its traceback."""
     if rc == 124:
-        return f"timed out after {timeout_s:.0f} s"
+        return f"timed out after {timeout_s:g} s"
     raw = log.read_text(errors="replace").splitlines()
     lines = [ln.strip() for ln in raw if ln.strip()]
     errs = [ln for ln in lines if ln.startswith("error:") or ln.startswith("iaao-twin: error:")]

@@ -170,3 +170,15 @@ def test_error_line_of_a_failed_stage(tmp_path):
     log.write_text("working\nerror: capture folder /x not found\n")
     assert _error_line(log, 2, 10) == "error: capture folder /x not found"
     assert _error_line(log, 124, 10) == "timed out after 10 s"
+
+
+def test_a_stage_past_its_timeout_is_stopped_and_reported(tmp_path):
+    import os
+
+    from iaao_twin.bench import run_stage
+
+    # a real capture cannot finish in half a second (SAPIEN alone takes longer to start)
+    rec = run_stage(["capture", "cabinet", "-o", str(tmp_path / "cap")], tmp_path / "capture.log", dict(os.environ),
+                    timeout_s=0.5)
+    assert rec["rc"] == 124 and rec["error"] == "timed out after 0.5 s"
+    assert rec["seconds"] < 20 and not (tmp_path / "cap").exists()
