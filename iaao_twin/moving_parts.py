@@ -157,6 +157,8 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
     parts: list[MovingPart] = []
     size = float(np.linalg.norm(np.ptp(np.concatenate([ps, qe]), axis=0)))
     rng = np.random.default_rng(0)
+    all_e = rem_e.copy()
+    tree_all = cKDTree(qe[all_e])
     while len(parts) < max_parts and len(rem_s) >= min_points and len(rem_e) >= min_points:
         tree = cKDTree(qe[rem_e])
         hyps = feats + _swept(ps, ns, rem_s, qe, ne, rem_e, tree, voxel, size, min_points, rng)
@@ -181,7 +183,9 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
         if len(S) < min_points or len(E) < min_points:
             continue
         same = _same_motion(parts, T, ps[S], tau)
-        if same is not None:
+        if same is None:
+            same = _explained_by(parts, ps[S], tree_all, 2 * tau)
+        if same is not None:  # leftovers of a part found before (its rim, next to its hinge): merge them
             p = parts[same]
             p.idx_start, p.idx_end = np.union1d(p.idx_start, S), np.union1d(p.idx_end, E)
             p.score += int(score)
@@ -189,6 +193,19 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             parts.append(MovingPart(T, S, E, int(score)))
         rem_s, rem_e = np.setdiff1d(rem_s, S), np.setdiff1d(rem_e, E)
     return parts, rem_s, rem_e
+
+
+def _explained_by(parts: list[MovingPart], pts: np.ndarray, tree: cKDTree, tol: float,
+                  frac: float = 0.5) -> int | None:
+    """Index of a found part whose motion already puts more than `frac` of the (n, 3) start points within
+    tol of moved end points (the tree's), else None: such points are no evidence of another part."""
+    best, best_f = None, frac
+    for k, p in enumerate(parts):
+        d, _ = tree.query(transform_points(p.T, pts), distance_upper_bound=tol)
+        f = float(np.mean(np.isfinite(d)))
+        if f > best_f:
+            best, best_f = k, f
+    return best
 
 
 def _swept(ps, ns, rem_s, qe, ne, rem_e, tree, voxel, size, min_points, rng, top: int = 6):
