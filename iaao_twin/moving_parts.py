@@ -159,7 +159,10 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
     rng = np.random.default_rng(0)
     all_e = rem_e.copy()
     tree_all = cKDTree(qe[all_e])
-    while len(parts) < max_parts and len(rem_s) >= min_points and len(rem_e) >= min_points:
+    rounds = 0
+    while (len(parts) < max_parts and rounds < max_parts + 4 and len(rem_s) >= min_points
+           and len(rem_e) >= min_points):
+        rounds += 1  # merged leftovers count too: rims and hinge fringes must not take a round each
         tree = cKDTree(qe[rem_e])
         hyps = feats + _swept(ps, ns, rem_s, qe, ne, rem_e, tree, voxel, size, min_points, rng)
         best = None
