@@ -283,7 +283,8 @@ def feature_motions(images_s, moved_s_pix: np.ndarray, images_e, moved_e_pix: np
 
 def sweep_hypotheses(S: np.ndarray, size: float, angle_step_deg: float = 3.0, slide_step: float = 0.01
                      ) -> list[np.ndarray]:
-    """(4, 4) start -> end candidates for a moved start cluster S (n, 3); size = the object's diagonal."""
+    """(4, 4) start -> end candidates for a moved start cluster S (n, 3); size = the object's diagonal;
+    slide_step = inf: rotations only."""
     centre, axes, half = obb_frame(S)
     out = []
     angles = np.deg2rad(np.arange(angle_step_deg, 180.0 + 1e-9, angle_step_deg))
@@ -295,7 +296,7 @@ def sweep_hypotheses(S: np.ndarray, size: float, angle_step_deg: float = 3.0, sl
             for sk in (-1, 1):
                 pivot = centre + axes[:, j] * sj * half[j] + axes[:, k] * sk * half[k]
                 out += [rotation_about(a, pivot, ang) for ang in angles]
-    dists = np.arange(slide_step, 0.8 * size, slide_step)
+    dists = np.arange(slide_step, 0.8 * size, slide_step) if np.isfinite(slide_step) else []
     for a in axes.T:
         for s in (-1, 1):
             for dist in dists:
