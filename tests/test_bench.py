@@ -135,7 +135,7 @@ STAGE_MODULES = ("iaao_twin.reconstruct", "iaao_twin.cli_reconstruct", "exporter
 def test_small_bench_end_to_end(tmp_path, monkeypatch):
     monkeypatch.delenv("IAAO_TWIN_CACHE", raising=False)
     out = tmp_path / "bench"
-    rc = cli.main(["bench", "cabinet", "-o", str(out), "--views", "6", "--resolution", "96"])
+    rc = cli.main(["bench", "cabinet", "-o", str(out), "--views", "6", "--resolution", "96", "--stage-timeout", "300"])
     res = json.loads((out / "results.json").read_text())
     (run,) = res["runs"]
     assert run["status"] == "ok", (run.get("failed_stages"), run.get("error"))
