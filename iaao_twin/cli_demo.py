@@ -85,8 +85,8 @@ def report(out: Path, result: dict[str, Any], times: dict[str, float]) -> str:
     if v:
         for st in ("start", "end"):
             if st in v["depth_mae_mm"]:
-                lines.append(f"closed loop (MuJoCo vs capture), {st:5s}: depth error {v['depth_mae_mm'][st]:.2f} mm, "
-                             f"mask IoU {_num(v['mask_iou'].get(st))}")
+                lines.append(f"closed loop (MuJoCo vs capture), {st:5s}: depth error "
+                             f"{v['depth_mae_mm'][st]:.2f} mm, mask IoU {_num(v['mask_iou'].get(st))}")
         failed = [k for k, ok in v["checks"].items() if not ok]
         lines.append(f"verify: {'pass' if v['passed'] else 'FAIL'}" + (f" ({', '.join(failed)} failed)" if failed else ""))
     lines += ["", text_table(["stage", "seconds"], [[k, f"{t:.1f}"] for k, t in times.items()]

@@ -17,8 +17,10 @@ from iaao_twin.twin_format import Part, Twin, save_twin
 
 # a cabinet: body, a door hinged on the left front edge, a drawer sliding out along -y
 BODY = trimesh.creation.box(extents=[0.6, 0.4, 0.8], transform=trimesh.transformations.translation_matrix([0, 0, 0.4]))
-DOOR = trimesh.creation.box(extents=[0.3, 0.02, 0.5], transform=trimesh.transformations.translation_matrix([-0.15, -0.21, 0.55]))
-DRAWER = trimesh.creation.box(extents=[0.5, 0.35, 0.15], transform=trimesh.transformations.translation_matrix([0, -0.05, 0.15]))
+DOOR = trimesh.creation.box(extents=[0.3, 0.02, 0.5],
+                            transform=trimesh.transformations.translation_matrix([-0.15, -0.21, 0.55]))
+DRAWER = trimesh.creation.box(extents=[0.5, 0.35, 0.15],
+                              transform=trimesh.transformations.translation_matrix([0, -0.05, 0.15]))
 HINGE = Joint("door_hinge", "revolute", "base", "door", [-0.3, -0.22, 0.0], [0, 0, 1], 0.0, 1.2, (0.0, 1.6),
               label="door")
 SLIDE = Joint("drawer_slide", "prismatic", "base", "drawer", [0, -0.2, 0.15], [0, -1, 0], 0.0, 0.25, (0.0, 0.3),
