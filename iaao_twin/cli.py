@@ -54,6 +54,8 @@ def main(argv: list[str] | None = None) -> int:
     # open3d's and torch's idle OpenMP threads spin; on a busy 2-core machine that slowed TSDF integration
     # ~100x. Must be set before libgomp loads, i.e. before any stage imports open3d.
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+    # MuJoCo's offscreen rendering (verify) needs a headless GL back end; EGL works on CPU (Mesa) and GPU.
+    os.environ.setdefault("MUJOCO_GL", "egl")
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):

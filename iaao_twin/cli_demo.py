@@ -8,7 +8,6 @@ metrics.json, pictures); on failure OUT is removed again, so nothing half-writte
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import time
 from pathlib import Path
@@ -106,8 +105,6 @@ def _num(x: Any) -> str:
 def run(args: argparse.Namespace) -> int:
     from .fsutil import check_output_dir
 
-    # headless offscreen rendering for verify, set before anything imports mujoco (as the tests do)
-    os.environ.setdefault("MUJOCO_GL", "egl")
     out = args.out.absolute()
     check_output_dir(out, args.overwrite)
     if out.exists():
