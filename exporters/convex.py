@@ -12,8 +12,10 @@ from __future__ import annotations
 import hashlib
 import multiprocessing
 import os
+import sys
 import tempfile
 from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -228,6 +230,24 @@ class DecompositionStats:
     n_meshes: int = 0
     n_cached: int = 0
     n_hulls: int = 0
+    n_fallback: int = 0  # meshes whose CoACD worker crashed twice: convex hull instead (warned)
+
+
+def _decompose_in_pool(meshes: list[trimesh.Trimesh], todo: list[int], settings: ConvexSettings, jobs: int,
+                       bar) -> dict[int, list[tuple[np.ndarray, np.ndarray]]]:
+    """Decompose meshes[i] for i in todo in forked workers; the ones whose worker died are left out."""
+    ctx = multiprocessing.get_context("fork")
+    computed = {}
+    with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
+        futures = {i: pool.submit(_decompose_uncached, np.asarray(meshes[i].vertices),
+                                  np.asarray(meshes[i].faces), settings) for i in todo}
+        for i, fut in futures.items():
+            try:
+                computed[i] = fut.result()
+            except BrokenProcessPool:
+                continue
+            bar.update(1)
+    return computed
 
 
 def decompose_meshes(meshes: list[trimesh.Trimesh], settings: ConvexSettings, jobs: int | None = None,
@@ -261,13 +281,17 @@ def decompose_meshes(meshes: list[trimesh.Trimesh], settings: ConvexSettings, jo
             import scipy.ndimage  # noqa: F401
             import skimage.measure  # noqa: F401
 
-            ctx = multiprocessing.get_context("fork")
-            with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx) as pool:
-                futures = {i: pool.submit(_decompose_uncached, np.asarray(meshes[i].vertices),
-                                          np.asarray(meshes[i].faces), settings) for i in todo}
-                computed = {}
-                for i, fut in futures.items():
-                    computed[i] = fut.result()
+            computed = _decompose_in_pool(meshes, todo, settings, jobs, bar)
+            # a worker that died (CoACD crashes on some inputs, or memory ran out while other jobs ran)
+            # breaks the whole pool: retry the rest one mesh per fresh worker, so one bad mesh is isolated
+            for i in [i for i in todo if i not in computed]:
+                computed.update(_decompose_in_pool(meshes, [i], settings, 1, bar))
+                if i not in computed:
+                    print(f"warning: CoACD crashed on mesh {i} twice; its collision shape is its convex hull",
+                          file=sys.stderr)
+                    hull = trimesh.convex.convex_hull(np.asarray(meshes[i].vertices))
+                    computed[i] = [(np.asarray(hull.vertices), np.asarray(hull.faces))]
+                    stats.n_fallback += 1
                     bar.update(1)
         bar.close()
         for i, hulls in computed.items():
