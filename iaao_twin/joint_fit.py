@@ -35,6 +35,7 @@ class JointModel:
     value: float
     residual_revolute: float
     residual_prismatic: float
+    revolute_eligible: bool = True  # False: the rotation was too small or its axis too far for a hinge
 
     @property
     def residual(self) -> float:
@@ -80,7 +81,8 @@ def fit_joint(T: np.ndarray, points: np.ndarray, cfg: JointFitConfig = JointFitC
     if revolute:
         return JointModel("revolute", d, o, theta, res_rev, res_pri)
     dist = float(np.linalg.norm(t_pri))
-    return JointModel("prismatic", t_pri / max(dist, 1e-12), c, dist, res_rev, res_pri)
+    eligible = np.degrees(theta) >= cfg.min_angle_deg and axis_dist <= cfg.max_axis_dist * size
+    return JointModel("prismatic", t_pri / max(dist, 1e-12), c, dist, res_rev, res_pri, bool(eligible))
 
 
 def confidence(model: JointModel, fit_rmse: float, inlier_fraction: float, voxel: float) -> float:
@@ -88,6 +90,10 @@ def confidence(model: JointModel, fit_rmse: float, inlier_fraction: float, voxel
     points are explained, and the chosen model beats the other clearly."""
     other = model.residual_prismatic if model.type == "revolute" else model.residual_revolute
     margin = 1.0 - np.exp(-max(other - model.residual, 0.0) / max(voxel, 1e-9))
+    if not model.revolute_eligible:
+        # a slide with a rotation below the hinge threshold: a far-away "hinge" fits it exactly but was
+        # ruled out by the rule, so it is no competitor that makes the choice doubtful
+        margin = 1.0
     data = float(np.exp(-max(fit_rmse, 0.0) / max(voxel, 1e-9)))
     return float(np.clip(data * np.clip(inlier_fraction, 0, 1) ** 0.5 * margin, 0.0, 1.0))
 
