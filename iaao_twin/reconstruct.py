@@ -200,7 +200,9 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                                                      p.T, voxel))
         seeds_s = {k + 1: p.idx_start for k, p in enumerate(found)}
         seeds_e = {k + 1: p.idx_end for k, p in enumerate(found)}
-        lab_s, lab_e = moving_parts.assign_labels(S.points, Q, motions, seeds_s, seeds_e, tau)
+        lab_s, lab_e = moving_parts.assign_labels(
+            S.points, Q, motions, seeds_s, seeds_e, tau,
+            visibility=(data["start"].images, data["end"].images, np.linalg.inv(G), margin))
         # the base's alignment again, on the base alone (the first pass saw the moving parts too)
         base_e = lab_e == 0
         G = global_align.icp(E.points[base_e], E.normals[base_e], S.points[lab_s == 0], S.normals[lab_s == 0],
