@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import gaussians as gs
-from . import global_align, joint_fit, kinematic_tree, moving_parts, part_motion
+from . import global_align, joint_fit, kinematic_tree, moving_parts, part_labels, part_motion
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -200,7 +200,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                                                      p.T, voxel))
         seeds_s = {k + 1: p.idx_start for k, p in enumerate(found)}
         seeds_e = {k + 1: p.idx_end for k, p in enumerate(found)}
-        lab_s, lab_e = moving_parts.assign_labels(
+        lab_s, lab_e = part_labels.assign_labels(
             S.points, Q, motions, seeds_s, seeds_e, tau,
             visibility=(data["start"].images, data["end"].images, np.linalg.inv(G), margin))
         # the base's alignment again, on the base alone (the first pass saw the moving parts too)

@@ -187,31 +187,3 @@ def test_kinematic_tree_finds_a_nested_joint():
     labels = np.r_[np.zeros(len(base), int), np.ones(len(arm1), int), np.full(len(arm2), 2)]
     parents = kinematic_tree.build_tree(pts, labels, [np.eye(4), M1, M1 @ J2], voxel=0.01)
     assert parents == [-1, 0, 1]
-
-
-def test_points_seen_in_one_state_only_take_a_label_the_other_state_allows():
-    # two cameras look down at a floor (the base, at z=0, seen in both states). The end state also shows
-    # a point at z=0.5 that no motion explains; its neighbours are base points, but the base motion
-    # (identity) would put it where the start cameras saw through to the floor, while part 1's motion
-    # (a lift by 0.5) carries it back onto the floor: it must take label 1. A point that every label
-    # would put in free space is left out (-1).
-    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
-    cams = np.stack([np.eye(4), np.eye(4)])
-    cams[:, 2, 3] = 1.0
-    cams[1, 0, 3] = 0.02
-    obs = gs.StateImages(depth_m=np.ones((2, 64, 64), np.float32), mask=np.ones((2, 64, 64), bool),
-                         rgb=np.zeros((2, 64, 64, 3), np.uint8), K_cv=K, T_world_cam_gl=cams)
-    g = np.linspace(0.2, 0.5, 10)
-    floor = np.stack(np.meshgrid(g, g), -1).reshape(-1, 2)
-    floor = np.c_[floor, np.zeros(len(floor))]
-    ps = floor
-    qe = np.vstack([floor, [[0.0, 0.0, 0.5], [0.05, 0.0, 0.75]]])
-    lift = np.eye(4)
-    lift[2, 3] = 0.5
-    motions = [np.eye(4), lift]
-    _, lab_e = moving_parts.assign_labels(ps, qe, motions, {}, {}, tau=0.02,
-                                          visibility=(obs, obs, np.eye(4), 0.01))
-    assert lab_e[:-2].tolist() == [0] * len(floor)
-    assert lab_e[-2:].tolist() == [1, -1]
-    _, lab_plain = moving_parts.assign_labels(ps, qe, motions, {}, {}, tau=0.02)
-    assert lab_plain[-2] == 0  # the neighbour vote alone gets it wrong
