@@ -199,17 +199,23 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
 
     scored = []
     for k, T0 in enumerate(hyps):
-        T = T0
+        starts = []
         if gravity and k <= n_yaw:
             # support slab onto support slab first: a large moving part cannot pull it away
+            T = T0
             for dist in (6 * coarse, 2 * coarse):
                 T = icp(ce[sup_e], cne[sup_e], cs[sup_s], cns[sup_s], T, max_dist=dist, iters=15,
                         yaw_only=True, fix_z=True)
-        else:
-            for dist in (6 * coarse, 2 * coarse):
-                T = icp(ce, cne, cs, cns, T, max_dist=dist, iters=15, yaw_only=gravity)
-        T = icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10, yaw_only=gravity)
-        scored.append((score(T), T))
+            starts.append(T)
+        # all points too: a moved part near the ground (a bottom-hinged door lying open) is in the end's
+        # support slab and drags the slab fit off the base (the oven turned 180 degrees without this path)
+        T = T0
+        for dist in (6 * coarse, 2 * coarse):
+            T = icp(ce, cne, cs, cns, T, max_dist=dist, iters=15, yaw_only=gravity)
+        starts.append(T)
+        for T in starts:
+            T = icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10, yaw_only=gravity)
+            scored.append((score(T), T))
     # exact ties (a perfectly symmetric body) go to the smallest rotation; `tie` > 0 widens that, which
     # only suits captures whose cameras share the object's frame (it would undo a real --misalign turn)
     # the support decides which rigid group is the base (a lid larger than the body cannot win), then the

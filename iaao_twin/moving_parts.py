@@ -215,10 +215,14 @@ def _swept(ps, ns, rem_s, qe, ne, rem_e, tree, voxel, size, min_points, rng, top
     """The best few articulation-sweep hypotheses (part_motion.sweep_hypotheses) for the largest moved
     start clusters, by coarse score on a sample of the remaining moved start points."""
     out = []
+    ce = clusters(qe, rem_e, 2.5 * voxel, min_points)[:3]
     for C in clusters(ps, rem_s, 2.5 * voxel, min_points)[:3]:
-        # (sweeping about the end clusters' box edges too fixed asym_desk's door but turned the oven's
-        # bottom-hinged door upwards, unflagged, and took 338 s there: not used)
+        # the hinge is an edge of the part's box in both states: sweep about the end clusters' edges too
+        # (asym_desk's door: 20 deg off without; this once broke the oven, but that was its 180-degree
+        # global misalignment, fixed in global_align)
         hyps = part_motion.sweep_hypotheses(ps[C], size, slide_step=max(2 * voxel, 0.005))
+        for E in ce:
+            hyps += part_motion.sweep_hypotheses(qe[E], size, slide_step=np.inf)
         sub = rng.choice(len(C), min(600, len(C)), replace=False)
         sc = part_motion.coarse_scores(hyps, ps[C[sub]], ns[C[sub]], tree, ne[rem_e], 3.0 * voxel)
         out += [hyps[i] for i in np.argsort(-sc, kind="stable")[:top] if sc[i] > 0]

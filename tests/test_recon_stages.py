@@ -187,3 +187,24 @@ def test_kinematic_tree_finds_a_nested_joint():
     labels = np.r_[np.zeros(len(base), int), np.ones(len(arm1), int), np.full(len(arm2), 2)]
     parents = kinematic_tree.build_tree(pts, labels, [np.eye(4), M1, M1 @ J2], voxel=0.01)
     assert parents == [-1, 0, 1]
+
+
+def test_global_alignment_of_a_bottom_hinged_door_lying_open(tmp_path):
+    # the oven's open door lies near the ground and sits in the end state's support slab: fitting that
+    # slab alone dragged the base 3-4 cm off, and the front/back-symmetric body then aligned turned by
+    # 180 degrees (measured on this capture before the all-points path: 180.0 deg)
+    import os
+
+    from iaao_twin.capture_format import load_capture
+    from iaao_twin.cli import main
+    from iaao_twin.reconstruct import ReconstructConfig, _stage_gaussians
+
+    os.environ.setdefault("VK_ICD_FILENAMES", "/usr/share/vulkan/icd.d/lvp_icd.json")
+    cap = tmp_path / "oven"
+    assert main(["capture", "oven", "-o", str(cap), "--views", "16", "--resolution", "128"]) == 0
+    cfg = ReconstructConfig(capture=cap, out=tmp_path / "twin", progress=False)
+    data, voxel = _stage_gaussians(load_capture(cap), cfg)
+    S, E = data["start"].g, data["end"].g
+    r = global_align.align_states(S.points, S.normals, E.points, E.normals, voxel)
+    assert part_motion.rotation_angle_deg(r.T_start_from_end) < 0.5
+    assert np.linalg.norm(r.T_start_from_end[:3, 3]) < 2 * voxel
