@@ -31,6 +31,23 @@ def assign_labels(ps: np.ndarray, qe: np.ndarray, motions: list[np.ndarray], see
     inside on the base and the base's inside on the door, and their surfaces into the wrong part meshes.
     Returns (labels_start (n,), labels_end (m,)).
     """
+    lab_s, lab_e, _, _ = assign_labels_backed(ps, qe, motions, seeds_s, seeds_e, tau, k, visibility)
+    return lab_s, lab_e
+
+
+def assign_labels_backed(ps: np.ndarray, qe: np.ndarray, motions: list[np.ndarray],
+                         seeds_s: dict[int, np.ndarray], seeds_e: dict[int, np.ndarray], tau: float, k: int = 8,
+                         visibility: tuple[StateImages, StateImages, np.ndarray, float] | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """assign_labels, plus per point whether its label is backed by evidence rather than by the vote alone.
+
+    Backed: a seed, a point its label's motion explains (geometry), or a point no motion explains for which
+    the visibility rule allows that one label only. The rest (no motion explains them and several labels
+    are allowed, so the neighbours' vote chose) are uncertain: a wrong vote puts a whole surface (a drawer's
+    inside) into the wrong part's mesh, a right one may be its only source (reconstruct's
+    --mesh-backed-labels leaves them out of the meshes; measured mixed, off by default).
+    Returns (labels_start (n,), labels_end (m,), backed_start (n,) bool, backed_end (m,) bool).
+    """
     tree_q, tree_p = cKDTree(qe), cKDTree(ps)
     fits_s = np.stack([np.isfinite(tree_q.query(transform_points(T, ps), distance_upper_bound=tau)[0])
                        for T in motions], 1)
@@ -41,7 +58,26 @@ def assign_labels(ps: np.ndarray, qe: np.ndarray, motions: list[np.ndarray], see
         obs_s, obs_e, T_es, margin = visibility
         possible_s = _possible(ps, fits_s, [T_es @ T for T in motions], obs_e, margin)
         possible_e = _possible(qe, fits_e, [np.linalg.inv(T) for T in motions], obs_s, margin)
-    return (_vote(ps, fits_s, seeds_s, k, possible_s), _vote(qe, fits_e, seeds_e, k, possible_e))
+    lab_s = _vote(ps, fits_s, seeds_s, k, possible_s)
+    lab_e = _vote(qe, fits_e, seeds_e, k, possible_e)
+    return (lab_s, lab_e, _backed(lab_s, fits_s, seeds_s, possible_s),
+            _backed(lab_e, fits_e, seeds_e, possible_e))
+
+
+def _backed(lab: np.ndarray, fits: np.ndarray, seeds: dict[int, np.ndarray],
+            possible: np.ndarray | None) -> np.ndarray:
+    """(n,) bool: lab (n,) is a seed, fits its own motion (fits (n, L)), or is the one `possible` label."""
+    n = len(lab)
+    ok = lab >= 0
+    own = np.zeros(n, dtype=bool)
+    own[ok] = fits[np.flatnonzero(ok), lab[ok]]
+    backed = own.copy()
+    for idx in seeds.values():
+        backed[idx] = True
+    if possible is not None:
+        none = ok & ~fits.any(1)
+        backed |= none & (possible.sum(1) == 1)
+    return backed & ok
 
 
 def _possible(points: np.ndarray, fits: np.ndarray, to_other: list[np.ndarray], other_obs: StateImages,

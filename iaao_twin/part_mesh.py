@@ -6,7 +6,8 @@ views integrate with their own camera poses; end-state views of part k integrate
 T_start_from_end[k] @ T_world_cam, which carries the end-state observation of the part back into the
 start-state world: the paper's state fusion, so what one state hides (an open drawer's inside) fills the
 start-state mesh. Meshes come out in the start-state world frame, with vertex colours, cleaned (degenerate
-and duplicate elements removed, small disconnected pieces dropped), ready for convex decomposition.
+and duplicate elements removed, small disconnected pieces dropped, simplified to at most `max_faces`
+faces), ready for convex decomposition.
 
 Speed: views are integrated on a strided grid of about `work_size` pixels and at most `max_views` views
 per state (evenly spaced) are used.
@@ -40,13 +41,14 @@ def import_open3d():
 
 @dataclass
 class PartMeshConfig:
-    sdf_trunc_voxels: float = 4.0  # TSDF truncation, in voxels
+    sdf_trunc_voxels: float = 2.0  # TSDF truncation, in voxels (4 merged thin panels seen from both sides)
     max_views: int | None = 32  # per state, evenly spaced; None = all
     work_size: int | None = 256  # integrate on a strided grid of about this many pixels; None = full
     depth_max_m: float = 20.0  # ignore depth beyond this
     min_part_pixels: int = 10  # a view contributes to a part only with this many of its pixels
     keep_fraction: float = 0.1  # keep connected pieces with >= this fraction of the largest's triangles
     min_triangles: int = 20  # ... and at least this many triangles
+    max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
 
 
 def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]],
@@ -180,6 +182,10 @@ def _clean(mesh, cfg: PartMeshConfig):
         return None
     mesh.remove_triangles_by_mask(~keep[cluster])
     mesh.remove_unreferenced_vertices()
+    if cfg.max_faces is not None and len(mesh.triangles) > cfg.max_faces:
+        mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(cfg.max_faces))
+        mesh.remove_degenerate_triangles()
+        mesh.remove_unreferenced_vertices()
     colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).round().astype(np.uint8)
     tm = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles),
                          vertex_colors=colors if len(colors) else None, process=True)

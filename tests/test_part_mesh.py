@@ -108,3 +108,15 @@ def test_bad_arguments(tmp_path):
         fuse_part_meshes(cap, {"start": [v.ids for v in views[:2]]}, {}, VOXEL)
     # a view set to None is skipped; all None gives no mesh, not an error
     assert fuse_part_meshes(cap, {"start": [None] * 4}, {}, VOXEL, PartMeshConfig()) == {}
+
+
+def test_meshes_above_max_faces_are_simplified_and_stay_accurate(tmp_path):
+    boxes = two_boxes()
+    views = [render(boxes, T) for T in ring_poses(8)]
+    cap = load_capture(write_capture(tmp_path, views, views))
+    labels = {"start": [v.ids for v in views]}
+    full = fuse_part_meshes(cap, labels, {}, VOXEL, PartMeshConfig(max_faces=None))
+    small = fuse_part_meshes(cap, labels, {}, VOXEL, PartMeshConfig(max_faces=500))
+    for k, (box, _) in enumerate(boxes):
+        assert len(full[k].faces) > 500 >= len(small[k].faces)
+        assert np.mean(_dist_to(box, small[k].vertices)) < VOXEL
