@@ -228,6 +228,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         tree_parents = kinematic_tree.build_tree(S.points, lab_s, motions, voxel)
     with timer("joint_fit"):
         joints, part_names = _fit_joints(S.points, S.normals, lab_s, Q, lab_e, motions, tree_parents, voxel,
+                                         (data["end"].images, np.linalg.inv(G), margin),
                                          cfg, notes)
     twin = Twin(parts=[], joints=joints, global_motion=G, timings=timer.timings, notes=notes)
     with atomic_output_dir(Path(cfg.out), cfg.overwrite) as tmp:
@@ -265,8 +266,13 @@ def part_label(model: joint_fit.JointModel, points: np.ndarray) -> str:
     return "lid" if model.origin[2] <= zmid else "door"
 
 
-def _fit_joints(P, Pn, lab_s, Q, lab_e, motions, parents, voxel, cfg, notes):
-    """Joint per moving part, relative to its parent; parts that did not move are folded into notes."""
+def _fit_joints(P, Pn, lab_s, Q, lab_e, motions, parents, voxel, end_view, cfg, notes):
+    """Joint per moving part, relative to its parent; parts that did not move are folded into notes.
+
+    end_view : (end-state images, T_end_from_start (4, 4), margin). The inlier fraction behind the
+    confidence counts only the part's points that some end camera can see after the motion: a door's
+    front that ends up facing the floor is unseen, not unexplained (it made a right oven door look doubtful).
+    """
     names = ["base"] + [f"part_{k}" for k in range(1, len(motions))]
     tree_q = cKDTree(Q)
     joints: list[Joint] = []
@@ -277,14 +283,19 @@ def _fit_joints(P, Pn, lab_s, Q, lab_e, motions, parents, voxel, cfg, notes):
         if model is None:
             notes.append(f"{names[k]} did not move measurably; kept as a rigid piece of its parent")
             continue
-        d, _ = tree_q.query(transform_points(motions[k], pts), distance_upper_bound=2 * voxel)
+        moved = transform_points(motions[k], pts)
+        d, _ = tree_q.query(moved, distance_upper_bound=2 * voxel)
         ok = np.isfinite(d)
         rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("inf")
-        conf = joint_fit.confidence(model, rmse, float(ok.mean()), voxel)
+        obs_e, T_es, margin = end_view
+        free, occ = moving_parts.visibility_votes(transform_points(T_es, moved), obs_e, margin)
+        seen = ok | (free + occ > 0)
+        inlier_fraction = float(ok.sum() / max(seen.sum(), 1))
+        conf = joint_fit.confidence(model, rmse, inlier_fraction, voxel)
         label = part_label(model, pts)
         j = joint_fit.to_joint(model, f"joint_{k}", names[parents[k]], names[k], label=label,
                                residual=model.residual, confidence=conf,
-                               extra={"fit_rmse": rmse, "inlier_fraction": float(ok.mean()),
+                               extra={"fit_rmse": rmse, "inlier_fraction": inlier_fraction,
                                       "n_points": int(len(pts))})
         if conf < cfg.min_confidence:
             j.extra["low_confidence"] = True
