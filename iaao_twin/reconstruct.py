@@ -10,7 +10,6 @@ CAPTURE/gt/.
 
 from __future__ import annotations
 
-import importlib
 import sys
 import time
 from dataclasses import dataclass, field
@@ -21,7 +20,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import gaussians as gs
-from . import global_align, joint_fit, kinematic_tree, moving_parts, part_labels, part_motion
+from . import global_align, joint_fit, kinematic_tree, moving_parts, part_labels, part_mesh, part_motion, summary_plot
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -118,16 +117,6 @@ def _progress(cfg: ReconstructConfig, desc: str):
     from tqdm import tqdm
 
     return lambda it: tqdm(it, desc=desc, leave=False)
-
-
-def _optional(module: str):
-    """A segmentation-side module if it is installed in this checkout, else None (reported in notes)."""
-    try:
-        return importlib.import_module(f"iaao_twin.{module}")
-    except ModuleNotFoundError as e:
-        if e.name != f"iaao_twin.{module}":
-            raise
-        return None
 
 
 @dataclass
@@ -246,7 +235,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             gs.save_ply(tmp / "gaussians_end.ply", E)
             np.save(tmp / "labels_start.npy", lab_s.astype(np.int32))
             np.save(tmp / "labels_end.npy", lab_e.astype(np.int32))
-            _write_summary_png(tmp / "summary.png", S.points, lab_s, Q, lab_e, joints, G, part_names, notes)
+            summary_plot.write_summary(tmp / "summary.png", S.points, lab_s, Q, lab_e, joints, G, part_names)
         twin.timings = dict(timer.timings)
         twin.extra = {"voxel": voxel, "alignment": {"inlier_fraction": al.inlier_fraction,
                                                     "support_fraction": al.support_fraction},
@@ -331,13 +320,8 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     """parts/<id>.obj for every part (TSDF over both states via part_mesh; points -> Poisson otherwise)."""
     (tmp / "parts").mkdir()
     T_se = {k: np.linalg.inv(motions[k]) @ G for k in range(len(motions))}
-    pm = _optional("part_mesh")
-    meshes = {}
-    if pm is not None:
-        pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
-        meshes = pm.fuse_part_meshes(cap, pixel_labels, T_se, voxel)
-    else:
-        notes.append("part meshes: part_mesh module absent, Poisson surfaces of the fused points instead")
+    pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
+    meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel)
     parts = []
     for k, name in enumerate(names):
         n_pts = int(np.sum(lab_s == k))
@@ -346,8 +330,7 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
         m = meshes.get(k)
         if m is None:
             m = _poisson_mesh(data, lab_s, lab_e, k, T_se[k], voxel)
-            if pm is not None:
-                notes.append(f"{name}: TSDF gave no surface, Poisson surface of its points instead")
+            notes.append(f"{name}: TSDF gave no surface, Poisson surface of its points instead")
         m.export(tmp / "parts" / f"{name}.obj")
         label = "base" if k == 0 else next((j.label for j in joints if j.child == name), "rigid piece")
         parts.append(Part(id=name, label=label, mesh=f"parts/{name}.obj", is_base=k == 0, n_points=n_pts))
@@ -371,30 +354,3 @@ def _poisson_mesh(data, lab_s, lab_e, k, T_se, voxel):
     return trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles),
                            vertex_colors=(np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).astype(np.uint8),
                            process=False)
-
-
-def _write_summary_png(path, P, lab_s, Q, lab_e, joints, G, names, notes):
-    sp = _optional("summary_plot")
-    if sp is not None:
-        sp.write_summary(path, P, lab_s, Q, lab_e, joints, G, names)
-        return
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig = plt.figure(figsize=(10, 5))
-    for i, (pts, lab, title) in enumerate(((P, lab_s, "start"), (Q, lab_e, "end (in start frame)"))):
-        ax = fig.add_subplot(1, 2, i + 1, projection="3d")
-        sel = np.random.default_rng(0).choice(len(pts), min(20000, len(pts)), replace=False)
-        ax.scatter(*pts[sel].T, c=lab[sel], cmap="tab10", vmin=0, vmax=9, s=0.5)
-        for j in joints:
-            o, d = j.origin, j.direction
-            ext = 0.5 * np.ptp(P, axis=0).max()
-            seg = np.stack([o - d * ext, o + d * ext])
-            ax.plot(*seg.T, color="k", lw=2)
-        ax.set_title(title)
-        ax.set_axis_off()
-    fig.suptitle("; ".join(f"{j.name}: {j.type} {j.label}" for j in joints) or "no articulated part")
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
