@@ -74,17 +74,21 @@ def image_normals(depth_m: np.ndarray, K_cv: np.ndarray) -> np.ndarray:
     H, W = depth_m.shape
     u = (np.arange(W) + 0.5 - K_cv[0, 2]) / K_cv[0, 0]
     v = (np.arange(H) + 0.5 - K_cv[1, 2]) / K_cv[1, 1]
-    P = np.stack([u[None, :] * depth_m, v[:, None] * depth_m, depth_m], axis=-1)
+    d = depth_m.astype(np.float32)
+    P = np.stack([u[None, :].astype(np.float32) * d, v[:, None].astype(np.float32) * d, d], axis=-1)
     dx = np.zeros_like(P)
     dy = np.zeros_like(P)
     dx[:, 1:-1] = P[:, 2:] - P[:, :-2]
     dy[1:-1] = P[2:] - P[:-2]
-    n = np.cross(dy, dx)
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    # dy x dx written out: np.cross on (H, W, 3) float64 was a third of the back-projection's time
+    n = np.stack([dy[..., 1] * dx[..., 2] - dy[..., 2] * dx[..., 1],
+                  dy[..., 2] * dx[..., 0] - dy[..., 0] * dx[..., 2],
+                  dy[..., 0] * dx[..., 1] - dy[..., 1] * dx[..., 0]], axis=-1)
+    norm = np.sqrt(np.sum(n * n, axis=-1, keepdims=True))
     n = np.where(norm > 0, n / np.maximum(norm, 1e-12), 0.0)
     flip = np.sum(n * P, axis=-1) > 0  # the normal must point back towards the camera (at the origin)
     n[flip] *= -1
-    return n
+    return n.astype(np.float64)
 
 
 def _edge_pixels(depth_m: np.ndarray, rel: float) -> np.ndarray:
@@ -190,10 +194,11 @@ def voxel_keys(points: np.ndarray, voxel: float, normals: np.ndarray | None = No
     return inverse, first
 
 
-def fuse(samples: PixelSamples, voxel: float, min_obs: int = 1) -> Gaussians:
+def fuse(samples: PixelSamples, voxel: float, min_obs: int = 1) -> tuple[Gaussians, np.ndarray]:
     """Fuse pixel samples on a voxel grid of edge `voxel` metres into one Gaussian per voxel.
 
     Voxels seen by fewer than `min_obs` pixels are dropped (isolated noise).
+    Returns (the Gaussians, (n_samples,) index of each sample's Gaussian, -1 where its voxel was dropped).
     """
     if voxel <= 0:
         raise ValueError("voxel must be positive")
@@ -214,9 +219,11 @@ def fuse(samples: PixelSamples, voxel: float, min_obs: int = 1) -> Gaussians:
     tangent = np.maximum(fp, voxel * 0.5)[keep]
     scales = np.stack([tangent, tangent, tangent * 0.1], axis=1)
     opacity = 1.0 - np.exp(-cnt[keep])  # more observations, more certain surface
-    return Gaussians(points=pts[keep], colors=col[keep], normals=nrm[keep], scales=scales,
-                     opacity=np.clip(opacity, 0.05, 0.99), rotations=quat_z_to(nrm[keep]),
-                     n_obs=cnt[keep].astype(np.int32))
+    new_index = np.where(keep, np.cumsum(keep) - 1, -1)
+    g = Gaussians(points=pts[keep], colors=col[keep], normals=nrm[keep], scales=scales,
+                  opacity=np.clip(opacity, 0.05, 0.99), rotations=quat_z_to(nrm[keep]),
+                  n_obs=cnt[keep].astype(np.int32))
+    return g, new_index[inv]
 
 
 def quat_z_to(normals: np.ndarray) -> np.ndarray:

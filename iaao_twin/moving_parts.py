@@ -147,7 +147,8 @@ def split_moving(ps: np.ndarray, ns: np.ndarray, moved_s: np.ndarray, qe: np.nda
     return reassign(parts, ps, ns, moved_s, qe, ne, moved_e, voxel, min_points)
 
 
-def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points, max_parts):
+def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points, max_parts,
+                           max_icp_points: int = 2000, max_rank_points: int = 20000):
     """Greedy: refine every hypothesis on the moved points it explains, keep the one explaining most,
     remove its points, repeat. Returns (parts, remaining start indices, remaining end indices)."""
     from .global_align import icp
@@ -165,22 +166,30 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
         rounds += 1  # merged leftovers count too: rims and hinge fringes must not take a round each
         tree = cKDTree(qe[rem_e])
         hyps = feats + _swept(ps, ns, rem_s, qe, ne, rem_e, tree, voxel, size, min_points, rng)
+        # hypotheses are ranked on subsamples of the moved points; only the winner's inliers are counted
+        # in full (at 64 x 512 px every hypothesis counted in full cost most of the reconstruction)
+        sub_s = _subsample(rem_s, max_rank_points, rng)
+        sub_e = _subsample(rem_e, max_rank_points, rng)
+        tree_sub = cKDTree(qe[sub_e])
+        f_s, f_e = len(sub_s) / len(rem_s), len(sub_e) / len(rem_e)
         best = None
         for h, T0 in enumerate(hyps):
-            a, _ = part_motion.inliers(ps[rem_s], ns[rem_s], qe[rem_e], ne[rem_e], T0, 1.5 * tau, tree)
-            if len(a) < min_points:
+            a, _ = part_motion.inliers(ps[sub_s], ns[sub_s], qe[rem_e], ne[rem_e], T0, 1.5 * tau, tree)
+            if len(a) < min_points * f_s:
                 continue
-            S = rem_s[a]
+            S = _subsample(sub_s[a], max_icp_points, rng)
             T = T0
             for dist in (1.5 * tau, tau):
                 T = icp(ps[S], ns[S], qe[rem_e], ne[rem_e], T, max_dist=dist, iters=15, tree=tree)
-            in_s, in_e = part_motion.inliers(ps[rem_s], ns[rem_s], qe[rem_e], ne[rem_e], T, tau, tree)
-            score = len(in_s) + len(in_e)
+            in_s, in_e = part_motion.inliers(ps[sub_s], ns[sub_s], qe[sub_e], ne[sub_e], T, tau, tree_sub)
+            score = len(in_s) / f_s + len(in_e) / f_e
             if best is None or score > best[0]:
-                best = (score, h, T, rem_s[in_s], rem_e[in_e])
+                best = (score, h, T)
         if best is None:
             break
-        score, h, T, S, E = best
+        _, h, T = best
+        in_s, in_e = part_motion.inliers(ps[rem_s], ns[rem_s], qe[rem_e], ne[rem_e], T, tau, tree)
+        score, S, E = len(in_s) + len(in_e), rem_s[in_s], rem_e[in_e]
         if h < len(feats):
             feats.pop(h)
         if len(S) < min_points or len(E) < min_points:
@@ -196,6 +205,11 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             parts.append(MovingPart(T, S, E, int(score)))
         rem_s, rem_e = np.setdiff1d(rem_s, S), np.setdiff1d(rem_e, E)
     return parts, rem_s, rem_e
+
+
+def _subsample(idx: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
+    """At most n of the indices idx (k,), sorted; all of them when k <= n."""
+    return idx if len(idx) <= n else np.sort(rng.choice(idx, n, replace=False))
 
 
 def _explained_by(parts: list[MovingPart], pts: np.ndarray, tree: cKDTree, tol: float,
@@ -223,7 +237,7 @@ def _swept(ps, ns, rem_s, qe, ne, rem_e, tree, voxel, size, min_points, rng, top
         hyps = part_motion.sweep_hypotheses(ps[C], size, slide_step=max(2 * voxel, 0.005))
         for E in ce:
             hyps += part_motion.sweep_hypotheses(qe[E], size, slide_step=np.inf)
-        sub = rng.choice(len(C), min(600, len(C)), replace=False)
+        sub = rng.choice(len(C), min(400, len(C)), replace=False)
         sc = part_motion.coarse_scores(hyps, ps[C[sub]], ns[C[sub]], tree, ne[rem_e], 3.0 * voxel)
         out += [hyps[i] for i in np.argsort(-sc, kind="stable")[:top] if sc[i] > 0]
     return out

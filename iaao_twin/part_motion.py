@@ -142,13 +142,14 @@ def best_motion(S: np.ndarray, S_n: np.ndarray, E: np.ndarray, E_n: np.ndarray, 
 
 
 def refine_motion(P: np.ndarray, P_n: np.ndarray, Q: np.ndarray, Q_n: np.ndarray, T: np.ndarray,
-                  voxel: float) -> np.ndarray:
+                  voxel: float, max_coarse_points: int = 10_000) -> np.ndarray:
     """Refine T with ICP of a part's start points P (n, 3) against the whole end cloud Q (m, 3) (start world),
     tightening the tolerance. Returns (4, 4)."""
     tree = cKDTree(Q)
-    for k in (3.0, 2.0, 1.0):
-        T = icp(P, P_n, Q, Q_n, T, max_dist=k * voxel, iters=30, tree=tree)
-    return T
+    sub = np.random.default_rng(0).choice(len(P), min(len(P), max_coarse_points), replace=False)
+    for k in (3.0, 2.0):  # the coarse levels converge as well on a sample; the last one uses every point
+        T = icp(P[sub], P_n[sub], Q, Q_n, T, max_dist=k * voxel, iters=30, tree=tree)
+    return icp(P, P_n, Q, Q_n, T, max_dist=voxel, iters=30, tree=tree)
 
 
 # --- correspondence-based starting motions -------------------------------------------------------------
@@ -176,10 +177,17 @@ def lift_keypoints(images, moved_pix: np.ndarray, T_out_from_world: np.ndarray, 
         if not moved_pix[i].any():
             continue
         m = cv2.dilate(moved_pix[i].astype(np.uint8) * 255, kernel)  # keypoints at a part's border too
-        kps, des = sift.detectAndCompute(cv2.cvtColor(images.rgb[i], cv2.COLOR_RGB2GRAY), m)
+        # detect in the moved pixels' box only (plus SIFT's descriptor support): the pyramid of a whole
+        # 512 px image cost most of this stage
+        rows, cols = np.flatnonzero(m.any(1)), np.flatnonzero(m.any(0))
+        r0, r1 = max(rows[0] - 24, 0), min(rows[-1] + 25, H)
+        c0, c1 = max(cols[0] - 24, 0), min(cols[-1] + 25, W)
+        gray = cv2.cvtColor(np.ascontiguousarray(images.rgb[i, r0:r1, c0:c1]), cv2.COLOR_RGB2GRAY)
+        kps, des = sift.detectAndCompute(gray, np.ascontiguousarray(m[r0:r1, c0:c1]))
         if des is None or len(kps) == 0:
             continue
-        c = np.clip(np.round(np.array([k.pt for k in kps])).astype(int), 0, [W - 1, H - 1])
+        c = np.array([k.pt for k in kps]) + [c0, r0]
+        c = np.clip(np.round(c).astype(int), 0, [W - 1, H - 1])
         z = images.depth_m[i, c[:, 1], c[:, 0]]
         ok = (z > 0) & moved_pix[i, c[:, 1], c[:, 0]]
         if images.mask is not None:
@@ -231,6 +239,20 @@ def kabsch(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     return T
 
 
+def kabsch_batch(p: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(b, 4, 4) least-squares rigid motions taking each (b, n, 3) p onto (b, n, 3) q (kabsch, batched)."""
+    cp, cq = p.mean(1, keepdims=True), q.mean(1, keepdims=True)
+    U, _, Vt = np.linalg.svd(np.swapaxes(p - cp, 1, 2) @ (q - cq))
+    V, Ut = np.swapaxes(Vt, 1, 2), np.swapaxes(U, 1, 2)
+    D = np.ones((len(p), 3))
+    D[:, 2] = np.sign(np.linalg.det(V @ Ut))
+    R = (V * D[:, None, :]) @ Ut
+    T = np.tile(np.eye(4), (len(p), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = cq[:, 0] - np.einsum("bij,bj->bi", R, cp[:, 0])
+    return T
+
+
 def ransac_motions(p: np.ndarray, q: np.ndarray, thr: float, min_inliers: int = 12, max_motions: int = 8,
                    iters: int = 2000, seed: int = 0) -> list[tuple[np.ndarray, int]]:
     """Sequential RANSAC of rigid motions on correspondences (n, 3) p -> (n, 3) q.
@@ -242,14 +264,24 @@ def ransac_motions(p: np.ndarray, q: np.ndarray, thr: float, min_inliers: int = 
     out = []
     while len(out) < max_motions and len(rem) >= max(3, min_inliers):
         best_n, best_in = 0, None
-        for _ in range(iters):
-            s = rng.choice(rem, 3, replace=False)
-            if np.linalg.norm(np.cross(p[s[1]] - p[s[0]], p[s[2]] - p[s[0]])) < thr * thr:
-                continue  # nearly collinear: the rotation about their line is free
-            T = kabsch(p[s], q[s])
-            inl = rem[np.linalg.norm(transform_points(T, p[rem]) - q[rem], axis=1) < thr]
-            if len(inl) > best_n:
-                best_n, best_in = len(inl), inl
+        s = rem[rng.integers(0, len(rem), size=(iters, 3))]  # (iters, 3) triples of distinct indices
+        s = s[(s[:, 0] != s[:, 1]) & (s[:, 0] != s[:, 2]) & (s[:, 1] != s[:, 2])]
+        area = np.linalg.norm(np.cross(p[s[:, 1]] - p[s[:, 0]], p[s[:, 2]] - p[s[:, 0]]), axis=1)
+        s = s[area >= thr * thr]  # nearly collinear triples leave the rotation about their line free
+        step = max(16, min(256, 1_000_000 // len(rem)))  # ~24 MB at a time
+        for start in range(0, len(s), step):
+            # the usual adaptive stop: enough triples drawn to hit an all-inlier one with 99.9% certainty
+            w = best_n / len(rem)
+            if start >= 256 and start >= np.log(1e-3) / np.log(max(1 - w ** 3, 1e-12)):
+                break
+            chunk = s[start:start + step]
+            T = kabsch_batch(p[chunk], q[chunk])  # (c, 4, 4)
+            moved = np.einsum("cij,nj->cni", T[:, :3, :3], p[rem]) + T[:, None, :3, 3]
+            n_in = (np.linalg.norm(moved - q[rem], axis=2) < thr).sum(1)
+            c = int(np.argmax(n_in))  # the first best, as a sequential loop would keep it
+            if n_in[c] > best_n:
+                best_n = int(n_in[c])
+                best_in = rem[np.linalg.norm(moved[c] - q[rem], axis=1) < thr]
         if best_in is None or best_n < min_inliers:
             break
         T = kabsch(p[best_in], q[best_in])

@@ -134,8 +134,7 @@ def _stage_gaussians(cap: Capture, cfg: ReconstructConfig) -> tuple[dict[str, St
     voxel = cfg.voxel if cfg.voxel > 0 else gs.auto_voxel(raw["start"][0], cfg.points_per_state)
     out = {}
     for name, (samples, images) in raw.items():
-        g = gs.fuse(samples, voxel)
-        inv, _ = gs.voxel_keys(samples.points.astype(np.float64), voxel, samples.normals)
+        g, inv = gs.fuse(samples, voxel)
         out[name] = StateData(samples, images, g, inv)
     return out, voxel
 

@@ -42,7 +42,7 @@ def test_fuse_plane_and_ply_round_trip(tmp_path):
     pts = np.c_[rng.random((n, 2)), np.zeros(n)]
     samples = gs.PixelSamples(points=pts, colors=np.full((n, 3), 0.25), normals=np.tile([0, 0, 1.0], (n, 1)),
                               footprint=np.full(n, 0.004), view=np.zeros(n, int), pixel=np.arange(n))
-    g = gs.fuse(samples, 0.02)
+    g, _ = gs.fuse(samples, 0.02)
     assert 2000 < g.n <= 2601  # about (1 / 0.02)^2 voxels
     assert np.allclose(g.points[:, 2], 0) and np.allclose(g.normals, [0, 0, 1])
     assert np.allclose(g.scales[:, 0], 0.01) and np.allclose(g.scales[:, 2], 0.001)  # max(fp, voxel/2)
@@ -65,7 +65,7 @@ def test_fuse_keeps_two_faces_of_a_thin_plate_apart():
     nrm = np.r_[np.tile([0, 0, 1.0], (n, 1)), np.tile([0, 0, -1.0], (n, 1))]
     s = gs.PixelSamples(np.r_[top, bot], np.full((2 * n, 3), 0.5), nrm, np.full(2 * n, 0.002),
                         np.zeros(2 * n, int), np.arange(2 * n))
-    g = gs.fuse(s, 0.01)
+    g, _ = gs.fuse(s, 0.01)
     assert np.all(np.abs(g.normals[:, 2]) > 0.99)
     assert np.sum(g.normals[:, 2] > 0) == np.sum(g.normals[:, 2] < 0)
 
