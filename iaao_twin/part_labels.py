@@ -1,83 +1,114 @@
 """Part labels per point of both states, from the part motions found by moving_parts.
 
-A point that exactly one motion explains (it lands on the other state's surface under that motion) takes
-that label; the others take their neighbours' vote among the labels still allowed for them.
+A point that exactly one motion explains (it lands on the other state's surface, normals agreeing, under
+that motion) takes that label. The others (explained by several motions, e.g. a wall a drawer slides
+along, or by none, e.g. a drawer's inside seen only when it is open) take the label of the nearest
+explained point along the observed surface, among the labels still allowed for them:
+
+- the surface graph joins Gaussians whose pixels are neighbours in some view with no depth jump between
+  them, so a label spreads over one rigid body's connected surface and not across the gap to another
+  part (a k-nearest-neighbour vote put an open drawer's inside on the cabinet above it);
+- only the core of each explained region spreads: explained points at the rim of a region are often
+  coincidences (a drawer's side wall near the cabinet's frame fits the base's motion), so the sources are
+  eroded a few rings, and explained points cut off from their label's main region are dropped;
+- a point no motion explains may only take a label whose motion carries it somewhere the other state's
+  cameras did not see through (visibility), else it is left out (-1).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.sparse import coo_matrix, csr_matrix, diags
+from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
-from .gaussians import StateImages
+from .gaussians import PixelSamples, StateImages
 from .joints import transform_points
 from .moving_parts import visibility_votes
+from .part_motion import matched
 
 
-def assign_labels(ps: np.ndarray, qe: np.ndarray, motions: list[np.ndarray], seeds_s: dict[int, np.ndarray],
-                  seeds_e: dict[int, np.ndarray], tau: float, k: int = 8,
-                  visibility: tuple[StateImages, StateImages, np.ndarray, float] | None = None
-                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Label every point of both states with the motion that explains it.
+def surface_graph(samples: PixelSamples, pixel_to_gauss: np.ndarray, points: np.ndarray,
+                  image_shape: tuple[int, int, int], max_edge: float, max_views: int = 32,
+                  max_px: int = 256) -> csr_matrix:
+    """(n, n) symmetric sparse graph over the n Gaussians `points` (n, 3) of one state.
 
+    Two Gaussians are joined when pixels of theirs are 8-neighbours in a view and the pixels' 3D points
+    are closer than max_edge (depth jumps were already dropped by the back-projection). Weights are the
+    distances between the Gaussians. At most max_views evenly spaced views, on a pixel grid of at most
+    max_px per side, are used: connectivity needs no more, and 64 views at 512 px would cost seconds.
+    samples : the state's pixel samples; pixel_to_gauss (n_samples,) their Gaussian (-1 = none);
+    image_shape (V, H, W).
+    """
+    V, H, W = image_shape
+    stride = max(1, int(np.ceil(max(H, W) / max_px)))
+    views = np.unique(np.linspace(0, V - 1, min(V, max_views)).round().astype(int))
+    col, row = samples.pixel % W, samples.pixel // W
+    keep = np.isin(samples.view, views) & (col % stride == 0) & (row % stride == 0) & (pixel_to_gauss >= 0)
+    idx = np.flatnonzero(keep)
+    Hs, Ws = (H + stride - 1) // stride, (W + stride - 1) // stride
+    vpos = np.searchsorted(views, samples.view[idx])
+    cs, rs = col[idx] // stride, row[idx] // stride
+    key = (vpos.astype(np.int64) * Hs + rs) * Ws + cs
+    lut = np.full(len(views) * Hs * Ws, -1, dtype=np.int64)
+    lut[key] = idx
+    lo_all, hi_all = [], []
+    for dr, dc in ((0, 1), (1, 0), (1, 1), (1, -1)):
+        ok = (rs + dr < Hs) & (cs + dc >= 0) & (cs + dc < Ws)
+        s = idx[ok]
+        t = lut[key[ok] + dr * Ws + dc]
+        s, t = s[t >= 0], t[t >= 0]
+        near = np.linalg.norm(samples.points[s] - samples.points[t], axis=1) < max_edge * np.hypot(dr, dc) * stride
+        a, b = pixel_to_gauss[s[near]], pixel_to_gauss[t[near]]
+        lo_all.append(np.minimum(a, b)[a != b])
+        hi_all.append(np.maximum(a, b)[a != b])
+    n = len(points)
+    pair = np.unique(np.concatenate(lo_all).astype(np.int64) * n + np.concatenate(hi_all))
+    lo, hi = pair // n, pair % n
+    w = np.linalg.norm(points[lo] - points[hi], axis=1) + 1e-9
+    return coo_matrix((np.r_[w, w], (np.r_[lo, hi], np.r_[hi, lo])), shape=(n, n)).tocsr()
+
+
+def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray, motions: list[np.ndarray],
+                  tau: float, graphs: tuple[csr_matrix, csr_matrix] | None = None,
+                  visibility: tuple[StateImages, StateImages, np.ndarray, float] | None = None,
+                  k: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Label every point of both states with the motion that explains it (see the module docstring).
+
+    ps, ns : (n, 3) start points and normals; qe, ne : (m, 3) end points and normals in the start world.
     motions : list of (4, 4) start -> end motions in the start world, index 0 = the base (identity).
-    seeds_s / seeds_e : label -> indices already known (the inliers of the part fits).
-    A point that exactly one motion explains takes it; the others (explained by several, e.g. near a
-    hinge, or by none, e.g. hidden in the other state) take the vote of their k nearest decided points.
-    visibility : (start images, end images, T_end_from_start (4, 4) world to world, margin): when given, a
-    point that no motion explains (seen in one state only, e.g. a drawer's inside) may only take a label
-    whose motion carries it to a place the other state's cameras did not see through; a point no label
-    can take is left out (-1). Without it, such points took their neighbours' vote, which put a drawer's
-    inside on the base and the base's inside on the door, and their surfaces into the wrong part meshes.
-    Returns (labels_start (n,), labels_end (m,)).
+    graphs : (start, end) surface graphs (surface_graph); without them the unexplained take the vote of
+    their k nearest explained points, which is also the fallback for points the graph does not reach.
+    visibility : (start images, end images, T_end_from_start (4, 4) world to world, margin).
+    Returns (labels_start (n,), labels_end (m,)), -1 = no label allowed.
     """
-    lab_s, lab_e, _, _ = assign_labels_backed(ps, qe, motions, seeds_s, seeds_e, tau, k, visibility)
-    return lab_s, lab_e
-
-
-def assign_labels_backed(ps: np.ndarray, qe: np.ndarray, motions: list[np.ndarray],
-                         seeds_s: dict[int, np.ndarray], seeds_e: dict[int, np.ndarray], tau: float, k: int = 8,
-                         visibility: tuple[StateImages, StateImages, np.ndarray, float] | None = None
-                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """assign_labels, plus per point whether its label is backed by evidence rather than by the vote alone.
-
-    Backed: a seed, a point its label's motion explains (geometry), or a point no motion explains for which
-    the visibility rule allows that one label only. The rest (no motion explains them and several labels
-    are allowed, so the neighbours' vote chose) are uncertain: a wrong vote puts a whole surface (a drawer's
-    inside) into the wrong part's mesh, a right one may be its only source (reconstruct's
-    --mesh-backed-labels leaves them out of the meshes; measured mixed, off by default).
-    Returns (labels_start (n,), labels_end (m,), backed_start (n,) bool, backed_end (m,) bool).
-    """
-    tree_q, tree_p = cKDTree(qe), cKDTree(ps)
-    fits_s = np.stack([np.isfinite(tree_q.query(transform_points(T, ps), distance_upper_bound=tau)[0])
-                       for T in motions], 1)
-    fits_e = np.stack([np.isfinite(tree_p.query(transform_points(np.linalg.inv(T), qe),
-                                                distance_upper_bound=tau)[0]) for T in motions], 1)
+    inv = [np.linalg.inv(T) for T in motions]
+    fits_s = _fits(ps, ns, cKDTree(qe), ne, motions, tau)
+    fits_e = _fits(qe, ne, cKDTree(ps), ns, inv, tau)
     possible_s = possible_e = None
     if visibility is not None:
         obs_s, obs_e, T_es, margin = visibility
         possible_s = _possible(ps, fits_s, [T_es @ T for T in motions], obs_e, margin)
-        possible_e = _possible(qe, fits_e, [np.linalg.inv(T) for T in motions], obs_s, margin)
-    lab_s = _vote(ps, fits_s, seeds_s, k, possible_s)
-    lab_e = _vote(qe, fits_e, seeds_e, k, possible_e)
-    return (lab_s, lab_e, _backed(lab_s, fits_s, seeds_s, possible_s),
-            _backed(lab_e, fits_e, seeds_e, possible_e))
+        possible_e = _possible(qe, fits_e, inv, obs_s, margin)
+    out = []
+    for P, fits, possible, g in ((ps, fits_s, possible_s, None if graphs is None else graphs[0]),
+                                 (qe, fits_e, possible_e, None if graphs is None else graphs[1])):
+        allowed = np.where(fits.any(1, keepdims=True), fits, True if possible is None else possible)
+        lab = np.where(fits.sum(1) == 1, np.argmax(fits, 1), -1)
+        if g is not None:
+            sources = _prune(g, _erode(g, lab), allowed)
+            lab = np.where(lab >= 0, lab, _propagate(g, sources, allowed))
+        out.append(_vote(P, lab, allowed, k, fill_base=possible is None))
+    return out[0], out[1]
 
 
-def _backed(lab: np.ndarray, fits: np.ndarray, seeds: dict[int, np.ndarray],
-            possible: np.ndarray | None) -> np.ndarray:
-    """(n,) bool: lab (n,) is a seed, fits its own motion (fits (n, L)), or is the one `possible` label."""
-    n = len(lab)
-    ok = lab >= 0
-    own = np.zeros(n, dtype=bool)
-    own[ok] = fits[np.flatnonzero(ok), lab[ok]]
-    backed = own.copy()
-    for idx in seeds.values():
-        backed[idx] = True
-    if possible is not None:
-        none = ok & ~fits.any(1)
-        backed |= none & (possible.sum(1) == 1)
-    return backed & ok
+def _fits(P: np.ndarray, Pn: np.ndarray, tree_other: cKDTree, Qn: np.ndarray, to_other: list[np.ndarray],
+          tau: float) -> np.ndarray:
+    """(n, L) bool: the (n, 3) points that each motion puts within tau of the other state's points (the
+    tree's, normals Qn) with agreeing normals; without the normal test, the rims of a drawer fitted the
+    cabinet's frame they pass."""
+    return np.stack([matched(transform_points(T, P), Pn @ T[:3, :3].T, tree_other, Qn, tau, 0.5)
+                     for T in to_other], 1)
 
 
 def _possible(points: np.ndarray, fits: np.ndarray, to_other: list[np.ndarray], other_obs: StateImages,
@@ -94,27 +125,72 @@ def _possible(points: np.ndarray, fits: np.ndarray, to_other: list[np.ndarray], 
     return possible
 
 
-def _vote(points: np.ndarray, fits: np.ndarray, seeds: dict[int, np.ndarray], k: int,
-          possible: np.ndarray | None = None) -> np.ndarray:
-    """Labels from unique fits and seeds, the undecided filled by k-nearest-neighbour votes among the
-    labels they fit (or, when they fit none, among the `possible` labels (n, L); -1 when none is)."""
-    n, L = fits.shape
-    lab = np.full(n, -1)
-    one = fits.sum(1) == 1
-    lab[one] = np.argmax(fits[one], 1)
-    for label, idx in seeds.items():
-        lab[idx] = label
-    decided = np.flatnonzero(lab >= 0)
-    und = np.flatnonzero(lab < 0)
+def _erode(graph: csr_matrix, lab: np.ndarray, rings: int = 5, frac: float = 0.75,
+           keep: float = 0.25) -> np.ndarray:
+    """(n,) labels with the rims of each labelled region peeled off: a point stays when at least `frac`
+    of its graph neighbours carry its label; a label stops eroding before it keeps less than `keep` of its
+    points (a thin part must keep a core)."""
+    g = graph.copy()
+    g.data[:] = 1.0
+    deg = np.maximum(np.asarray(g.sum(1)).ravel(), 1)
+    out = lab.copy()
+    for label in range(int(lab.max()) + 1):
+        mine = out == label
+        n0 = mine.sum()
+        for _ in range(rings):
+            core = mine & (g @ mine.astype(float) >= frac * deg)
+            if core.sum() < keep * n0:
+                break
+            mine = core
+        out[(out == label) & ~mine] = -1
+    return out
+
+
+def _prune(graph: csr_matrix, lab: np.ndarray, allowed: np.ndarray, frac: float = 0.2) -> np.ndarray:
+    """(n,) labels without the labelled points cut off from their label's main region: those in
+    components (of the graph over points allowed that label) holding under `frac` of the largest one's."""
+    out = lab.copy()
+    for label in range(allowed.shape[1]):
+        mine = np.flatnonzero(lab == label)
+        if len(mine) == 0:
+            continue
+        on = diags((allowed[:, label] | (lab == label)).astype(float))
+        _, comp = connected_components(on @ graph @ on, directed=False)
+        count = np.bincount(comp[mine])
+        out[mine[count[comp[mine]] < frac * count.max()]] = -1
+    return out
+
+
+def _propagate(graph: csr_matrix, sources: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+    """(n,) the label of the nearest source along the graph among each point's allowed labels (n, L),
+    travelling only through points allowed that label; -1 where no source is reachable."""
+    n, L = allowed.shape
+    dist = np.full((n, L), np.inf)
+    for label in range(L):
+        src = np.flatnonzero(sources == label)
+        if len(src) == 0:
+            continue
+        on = diags((allowed[:, label] | (sources == label)).astype(float))
+        dist[:, label] = dijkstra(on @ graph @ on, directed=False, indices=src, min_only=True)
+    dist[~allowed] = np.inf
+    best = np.argmin(dist, 1)
+    return np.where(np.isfinite(dist[np.arange(n), best]), best, -1)
+
+
+def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill_base: bool) -> np.ndarray:
+    """Labels (n,) with the undecided (-1) filled by the vote of their k nearest decided points among
+    their allowed labels (n, L); -1 when none is allowed, or 0 (the base) when fill_base."""
+    lab = lab.copy()
+    decided, und = np.flatnonzero(lab >= 0), np.flatnonzero(lab < 0)
     if len(und) and len(decided):
         _, nb = cKDTree(points[decided]).query(points[und], k=min(k, len(decided)))
         nb = nb.reshape(len(und), -1)
-        votes = np.zeros((len(und), L))
+        votes = np.zeros((len(und), allowed.shape[1]))
         for j in range(nb.shape[1]):
             np.add.at(votes, (np.arange(len(und)), lab[decided[nb[:, j]]]), 1.0)
-        allowed = np.where(fits[und].any(1, keepdims=True), fits[und], True if possible is None else possible[und])
-        votes = np.where(allowed, votes + 1e-3, -1)  # ties and no votes: the allowed label first
-        lab[und] = np.where(allowed.any(1), np.argmax(votes, 1), -1)
-    if possible is None:
+        ok = allowed[und]
+        votes = np.where(ok, votes + 1e-3, -1)  # ties and no votes: the allowed label first
+        lab[und] = np.where(ok.any(1), np.argmax(votes, 1), -1)
+    if fill_base:
         lab[lab < 0] = 0
     return lab

@@ -92,7 +92,7 @@ def rotation_angle_deg(T: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
 
 
-def _matched(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
+def matched(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
              k: int = 4) -> np.ndarray:
     """(n,) bool: points with a neighbour in the tree within tau whose normal agrees (cos > min_cos)."""
     k = min(k, tree.n)
@@ -108,8 +108,8 @@ def inliers(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.nda
     """Indices of (n, 3) S that land within tau of (m, 3) target after T with agreeing normals, and of
     target within tau of T S. Normals decide between the two faces of a plate and reject flipped fits."""
     TS, TSn = transform_points(T, S), S_n @ T[:3, :3].T
-    a = _matched(TS, TSn, tree or cKDTree(target), target_n, tau, min_cos)
-    b = _matched(target, target_n, cKDTree(TS), TSn, tau, min_cos)
+    a = matched(TS, TSn, tree or cKDTree(target), target_n, tau, min_cos)
+    b = matched(target, target_n, cKDTree(TS), TSn, tau, min_cos)
     return np.flatnonzero(a), np.flatnonzero(b)
 
 

@@ -52,9 +52,6 @@ class ReconstructConfig:
     refine_2d3d: bool = field(default=False, metadata={
         "help": "refine each part's motion against the other state's depth/mask/colour images (torch); "
                 "off by default: measured to loosen ICP's fit on clean SAPIEN captures"})
-    mesh_backed_labels: bool = field(default=False, metadata={
-        "help": "part meshes fuse a moving part's points only where geometry or visibility backs the label "
-                "(not the neighbour vote); off by default: cabinet CD-m 55->18 but storage drawers 86->102"})
     seed: int = field(default=0, metadata={"help": "random seed (subsampling, RANSAC)"})
     json: bool = field(default=False, metadata={"help": "print a machine-readable summary (JSON)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
@@ -75,8 +72,8 @@ class ReconstructResult:
                 "global_motion": np.asarray(self.twin.global_motion).tolist(), "timings": self.timings}
 
 
-STAGES = ("load", "gaussians", "global_align", "moving_parts", "part_motion", "kinematic_tree",
-          "joint_fit", "part_mesh", "write")
+STAGES = ("load", "gaussians", "global_align", "moving_parts", "part_motion", "part_labels", "refine_motion",
+          "kinematic_tree", "joint_fit", "part_mesh", "write")
 
 
 class _Timer:
@@ -189,11 +186,13 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         for p in found:
             motions.append(part_motion.refine_motion(S.points[p.idx_start], S.normals[p.idx_start], Q, Qn,
                                                      p.T, voxel))
-        seeds_s = {k + 1: p.idx_start for k, p in enumerate(found)}
-        seeds_e = {k + 1: p.idx_end for k, p in enumerate(found)}
-        lab_s, lab_e, backed_s, backed_e = part_labels.assign_labels_backed(
-            S.points, Q, motions, seeds_s, seeds_e, tau,
+    with timer("part_labels"):
+        graphs = tuple(part_labels.surface_graph(d.samples, d.pixel_to_gauss, d.g.points, d.images.depth_m.shape,
+                                                 3.0 * voxel) for d in (data["start"], data["end"]))
+        lab_s, lab_e = part_labels.assign_labels(
+            S.points, S.normals, Q, Qn, motions, tau, graphs=graphs,
             visibility=(data["start"].images, data["end"].images, np.linalg.inv(G), margin))
+    with timer("refine_motion"):
         # the base's alignment again, on the base alone (the first pass saw the moving parts too)
         base_e = lab_e == 0
         G = global_align.icp(E.points[base_e], E.normals[base_e], S.points[lab_s == 0], S.normals[lab_s == 0],
@@ -221,13 +220,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     twin = Twin(parts=[], joints=joints, global_motion=G, timings=timer.timings, notes=notes)
     with atomic_output_dir(Path(cfg.out), cfg.overwrite) as tmp:
         with timer("part_mesh"):
-            mesh_s, mesh_e = lab_s, lab_e
-            if cfg.mesh_backed_labels:
-                # a wrong vote moves a whole surface (a drawer's inside) into another part's mesh; but a right
-                # one is often the only source of a drawer's inside, hence off by default (measured)
-                mesh_s = np.where(backed_s | (lab_s == 0), lab_s, -1)
-                mesh_e = np.where(backed_e | (lab_e == 0), lab_e, -1)
-            parts = _write_meshes(tmp, cap, data, mesh_s, mesh_e, motions, G, voxel, part_names, joints, notes)
+            parts = _write_meshes(tmp, cap, data, lab_s, lab_e, motions, G, voxel, part_names, joints, notes)
         twin.parts = parts
         with timer("write"):
             gs.save_ply(tmp / "gaussians_start.ply", S)

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from scipy.spatial import cKDTree
+
 from iaao_twin import gaussians as gs
 from iaao_twin import part_labels
 
@@ -32,24 +34,71 @@ def test_points_seen_in_one_state_only_take_a_label_the_other_state_allows():
     # (a lift by 0.5) carries it back onto the floor: it must take label 1. A point that every label
     # would put in free space is left out (-1).
     obs, floor, lift = _floor_scene()
+    up = np.tile([0.0, 0.0, 1.0], (len(floor) + 2, 1))
     ps = floor
     qe = np.vstack([floor, [[0.0, 0.0, 0.5], [0.05, 0.0, 0.75]]])
     motions = [np.eye(4), lift]
-    _, lab_e = part_labels.assign_labels(ps, qe, motions, {}, {}, tau=0.02,
+    _, lab_e = part_labels.assign_labels(ps, up[:-2], qe, up, motions, tau=0.02,
                                           visibility=(obs, obs, np.eye(4), 0.01))
     assert lab_e[:-2].tolist() == [0] * len(floor)
     assert lab_e[-2:].tolist() == [1, -1]
-    _, lab_plain = part_labels.assign_labels(ps, qe, motions, {}, {}, tau=0.02)
+    _, lab_plain = part_labels.assign_labels(ps, up[:-2], qe, up, motions, tau=0.02)
     assert lab_plain[-2] == 0  # the neighbour vote alone gets it wrong
 
 
-def test_backed_marks_labels_with_evidence_and_not_bare_votes():
-    # floor points fit the base motion (backed); a point no motion explains is backed when the visibility
-    # rule leaves it one label, and not backed when the neighbour vote alone decided it (no visibility)
+def test_fits_need_agreeing_normals():
+    # a floor point whose normal points sideways does not fit the floor under the identity: it is not
+    # the same surface, only near it
     obs, floor, lift = _floor_scene()
-    qe = np.vstack([floor, [[0.0, 0.0, 0.5]]])
-    _, lab_e, _, backed_e = part_labels.assign_labels_backed(floor, qe, [np.eye(4), lift], {}, {}, tau=0.02,
-                                                             visibility=(obs, obs, np.eye(4), 0.01))
-    assert lab_e[-1] == 1 and backed_e.all()
-    _, lab_v, _, backed_v = part_labels.assign_labels_backed(floor, qe, [np.eye(4), lift], {}, {}, tau=0.02)
-    assert lab_v[-1] == 0 and backed_v[:-1].all() and not backed_v[-1]
+    up = np.tile([0.0, 0.0, 1.0], (len(floor), 1))
+    side = up.copy()
+    side[0] = [1.0, 0.0, 0.0]
+    fits = part_labels._fits(floor, side, cKDTree(floor), up, [np.eye(4), lift], tau=0.02)
+    assert fits[1:, 0].all() and not fits[0, 0] and not fits[:, 1].any()
+
+
+def _two_plates():
+    """Pixel samples of one 40 x 40 px view of two coplanar plates (z=0) with a one-pixel gap of no depth
+    between them at column 20: left plate columns 0-19, right plate columns 21-39; one Gaussian per
+    pixel. Returns (samples, pixel_to_gauss, points (n, 3), image shape (1, 40, 40))."""
+    H = W = 40
+    rr, cc = np.mgrid[0:H, 0:W]
+    keep = (cc != 20).ravel()
+    pix = np.flatnonzero(keep)
+    pts = np.c_[cc.ravel()[pix] * 0.01, rr.ravel()[pix] * 0.01, np.zeros(len(pix))]
+    n = len(pix)
+    samples = gs.PixelSamples(points=pts.astype(np.float32), colors=np.zeros((n, 3), np.float32),
+                              normals=np.tile([0, 0, 1.0], (n, 1)).astype(np.float32),
+                              footprint=np.full(n, 0.01, np.float32), view=np.zeros(n, np.int32), pixel=pix)
+    return samples, np.arange(n), pts, (1, H, W)
+
+
+def test_labels_spread_along_the_surface_not_across_a_gap():
+    # the left plate's core is explained by label 0 and the right plate's by label 1 (first columns only);
+    # the rest fits nothing and may take either. Along the surface graph the right plate is reached from
+    # its own explained columns only, though many of its points are nearer (in 3D, across the gap) to
+    # the left plate's explained points than to the right plate's
+    samples, p2g, pts, shape = _two_plates()
+    g = part_labels.surface_graph(samples, p2g, pts, shape, max_edge=0.015)
+    col = np.round(pts[:, 0] / 0.01).astype(int)
+    assert part_labels.connected_components(g, directed=False)[0] == 2
+    lab = np.full(len(pts), -1)
+    lab[col <= 18] = 0
+    lab[col >= 36] = 1
+    allowed = np.ones((len(pts), 2), bool)
+    out = part_labels._propagate(g, part_labels._erode(g, lab, rings=1), allowed)
+    assert (out[col <= 19] == 0).all() and (out[col >= 21] == 1).all()
+
+
+def test_erosion_drops_a_thin_coincidence_but_keeps_a_thin_part():
+    samples, p2g, pts, shape = _two_plates()
+    g = part_labels.surface_graph(samples, p2g, pts, shape, max_edge=0.015)
+    col = np.round(pts[:, 0] / 0.01).astype(int)
+    lab = np.zeros(len(pts), int)
+    lab[col >= 13] = 1  # label 1's region, columns 13-19 of the left plate
+    lab[col == 5] = 1  # and a one-column stripe of label 1 inside label 0's region: a rim coincidence
+    lab[col >= 21] = 2
+    lab[(col >= 21) & (col <= 23)] = 3  # a three-column part: eroding it away would lose it
+    out = part_labels._erode(g, lab, rings=5, keep=0.25)
+    assert not (out[col == 5] == 1).any() and (out[col == 18] == 1).any()
+    assert (out == 3).any() and (out[col == 30] == 2).all()
