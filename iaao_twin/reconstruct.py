@@ -2,7 +2,8 @@
 
 Stages run here: 1 Gaussians per state, 5 global alignment (base locked on the support), 6 moving-part
 discovery (free-space change detection + sequential rigid fitting), 7 per-part motion (3D), 8 joint
-models, 9 part meshes (part_mesh's TSDF over both states), 10 kinematic tree. Not yet wired in: stages 2-4
+models, part labels of every point of both states (part_labels), 9 part meshes (part_mesh's TSDF over both
+states), 10 kinematic tree. Not yet wired in: stages 2-4
 (mask proposals, association); the 2D-3D refinement of stage 7 is optional (--refine-2d3d). Part motions
 come from SIFT correspondences (sequential RANSAC) and articulation sweeps, refined with ICP. Never reads
 CAPTURE/gt/.
@@ -187,8 +188,10 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             motions.append(part_motion.refine_motion(S.points[p.idx_start], S.normals[p.idx_start], Q, Qn,
                                                      p.T, voxel))
     with timer("part_labels"):
+        # 2 voxels: 3 let the labels cross the 1.4 cm gap between the cabinet's door and drawer (measured:
+        # cabinet CD-m 8.0 -> 3.0, 1.5 voxels cut surfaces apart and gave 10)
         graphs = tuple(part_labels.surface_graph(d.samples, d.pixel_to_gauss, d.g.points, d.images.depth_m.shape,
-                                                 3.0 * voxel) for d in (data["start"], data["end"]))
+                                                 2.0 * voxel) for d in (data["start"], data["end"]))
         lab_s, lab_e = part_labels.assign_labels(
             S.points, S.normals, Q, Qn, motions, tau, graphs=graphs,
             visibility=(data["start"].images, data["end"].images, np.linalg.inv(G), margin))
