@@ -203,7 +203,10 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         Q = transform_points(G, E.points)
         Qn = E.normals @ G[:3, :3].T
         for k in range(1, len(motions)):
+            # the part's labelled points and the inliers it was found with: the labels alone left hinge-side
+            # points of a door on the base at 160 px and the door axis went 0.27 -> 0.59 degrees off
             sel = lab_s == k
+            sel[found[k - 1].idx_start] = True
             motions[k] = part_motion.refine_motion(S.points[sel], S.normals[sel], Q, Qn, motions[k], voxel)
             if cfg.refine_2d3d and sel.any() and (lab_e == k).any():
                 from . import refine_2d3d
