@@ -195,6 +195,13 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         lab_s, lab_e = part_labels.assign_labels(
             S.points, S.normals, Q, Qn, motions, tau, graphs=graphs,
             visibility=(data["start"].images, data["end"].images, np.linalg.inv(G), margin))
+        for k, p in enumerate(found, start=1):
+            # a part is known by the inliers it was found with: if the labels gave it no point of a state
+            # (its points explained by other motions too, seen on 179's small part), those inliers stand in
+            if not (lab_s == k).any():
+                lab_s[p.idx_start] = k
+            if not (lab_e == k).any():
+                lab_e[p.idx_end] = k
     with timer("refine_motion"):
         # the base's alignment again, on the base alone (the first pass saw the moving parts too)
         base_e = lab_e == 0
