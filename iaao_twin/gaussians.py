@@ -84,9 +84,9 @@ def image_normals(depth_m: np.ndarray, K_cv: np.ndarray) -> np.ndarray:
     n = np.stack([dy[..., 1] * dx[..., 2] - dy[..., 2] * dx[..., 1],
                   dy[..., 2] * dx[..., 0] - dy[..., 0] * dx[..., 2],
                   dy[..., 0] * dx[..., 1] - dy[..., 1] * dx[..., 0]], axis=-1)
-    norm = np.sqrt(np.sum(n * n, axis=-1, keepdims=True))
+    norm = np.sqrt(np.einsum("hwc,hwc->hw", n, n))[..., None]
     n = np.where(norm > 0, n / np.maximum(norm, 1e-12), 0.0)
-    flip = np.sum(n * P, axis=-1) > 0  # the normal must point back towards the camera (at the origin)
+    flip = np.einsum("hwc,hwc->hw", n, P) > 0  # the normal must point back towards the camera (at the origin)
     n[flip] *= -1
     return n.astype(np.float64)
 
@@ -137,6 +137,7 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "colors", "normals", "footprint", "view",
                                                          "pixel")}
     views = range(len(state.frames))
+    ray = None
     for i in (progress(views) if progress else views):
         depth = state.load_depth_m(i)
         mask = state.load_mask(i)
@@ -149,13 +150,14 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
             valid &= mask
         normals_cv = image_normals(depth, K)
         valid &= ~_edge_pixels(depth, edge_rel)
+        if ray is None:  # the unit viewing ray per pixel: the same for every view of the state
+            H, W = depth.shape
+            uu = (np.arange(W) + 0.5 - K[0, 2]) / K[0, 0]
+            vv = (np.arange(H) + 0.5 - K[1, 2]) / K[1, 1]
+            ray = np.stack(np.broadcast_arrays(uu[None, :], vv[:, None], np.ones((H, W))), axis=-1)
+            ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
         # cos of the angle between the normal and the viewing ray
-        H, W = depth.shape
-        uu = (np.arange(W) + 0.5 - K[0, 2]) / K[0, 0]
-        vv = (np.arange(H) + 0.5 - K[1, 2]) / K[1, 1]
-        ray = np.stack(np.broadcast_arrays(uu[None, :], vv[:, None], np.ones((H, W))), axis=-1)
-        ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
-        cos = -np.sum(ray * normals_cv, axis=-1)
+        cos = -np.einsum("hwc,hwc->hw", ray, normals_cv)
         valid &= cos > min_cos
         T = state.frames[i].T_world_cam_gl
         pts, idx = backproject(depth, K, T, valid)
