@@ -58,7 +58,7 @@ def surface_graph(samples: PixelSamples, pixel_to_gauss: np.ndarray, points: np.
         s = idx[ok]
         t = lut[key[ok] + dr * Ws + dc]
         s, t = s[t >= 0], t[t >= 0]
-        near = np.linalg.norm(samples.points[s] - samples.points[t], axis=1) < max_edge * np.hypot(dr, dc) * stride
+        near = np.linalg.norm(samples.points[s] - samples.points[t], axis=1) < max_edge * np.hypot(dr, dc)
         a, b = pixel_to_gauss[s[near]], pixel_to_gauss[t[near]]
         lo_all.append(np.minimum(a, b)[a != b])
         hi_all.append(np.maximum(a, b)[a != b])
