@@ -96,8 +96,11 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
         allowed = np.where(fits.any(1, keepdims=True), fits, True if possible is None else possible)
         lab = np.where(fits.sum(1) == 1, np.argmax(fits, 1), -1)
         if g is not None:
-            sources = _prune(g, _erode(g, lab), allowed)
-            lab = np.where(lab >= 0, lab, _propagate(g, sources, allowed))
+            # per label, the graph over the points allowed that label (an explained point is allowed its
+            # own): its components prune the sources, its paths carry them
+            within = [_restrict(g, allowed[:, label]) for label in range(allowed.shape[1])]
+            sources = _prune(within, _erode(g, lab))
+            lab = np.where(lab >= 0, lab, _propagate(within, sources, allowed))
         out.append(_vote(P, lab, allowed, k, fill_base=possible is None))
     return out[0], out[1]
 
@@ -146,32 +149,37 @@ def _erode(graph: csr_matrix, lab: np.ndarray, rings: int = 5, frac: float = 0.7
     return out
 
 
-def _prune(graph: csr_matrix, lab: np.ndarray, allowed: np.ndarray, frac: float = 0.2) -> np.ndarray:
+def _restrict(graph: csr_matrix, on: np.ndarray) -> csr_matrix:
+    """The (n, n) graph with every edge touching a point outside the (n,) bool mask `on` removed."""
+    d = diags(on.astype(float))
+    return d @ graph @ d
+
+
+def _prune(within: list[csr_matrix], lab: np.ndarray, frac: float = 0.2) -> np.ndarray:
     """(n,) labels without the labelled points cut off from their label's main region: those in
-    components (of the graph over points allowed that label) holding under `frac` of the largest one's."""
+    components of within[label] (the graph over the points allowed that label) holding under `frac` of the
+    largest one's labelled points."""
     out = lab.copy()
-    for label in range(allowed.shape[1]):
+    for label, g in enumerate(within):
         mine = np.flatnonzero(lab == label)
         if len(mine) == 0:
             continue
-        on = diags((allowed[:, label] | (lab == label)).astype(float))
-        _, comp = connected_components(on @ graph @ on, directed=False)
+        _, comp = connected_components(g, directed=False)
         count = np.bincount(comp[mine])
         out[mine[count[comp[mine]] < frac * count.max()]] = -1
     return out
 
 
-def _propagate(graph: csr_matrix, sources: np.ndarray, allowed: np.ndarray) -> np.ndarray:
+def _propagate(within: list[csr_matrix], sources: np.ndarray, allowed: np.ndarray) -> np.ndarray:
     """(n,) the label of the nearest source along the graph among each point's allowed labels (n, L),
-    travelling only through points allowed that label; -1 where no source is reachable."""
+    travelling for each label only along within[label] (the graph over the points allowed it); -1 where
+    no source is reachable."""
     n, L = allowed.shape
     dist = np.full((n, L), np.inf)
-    for label in range(L):
+    for label, g in enumerate(within):
         src = np.flatnonzero(sources == label)
-        if len(src) == 0:
-            continue
-        on = diags((allowed[:, label] | (sources == label)).astype(float))
-        dist[:, label] = dijkstra(on @ graph @ on, directed=False, indices=src, min_only=True)
+        if len(src):
+            dist[:, label] = dijkstra(g, directed=False, indices=src, min_only=True)
     dist[~allowed] = np.inf
     best = np.argmin(dist, 1)
     return np.where(np.isfinite(dist[np.arange(n), best]), best, -1)

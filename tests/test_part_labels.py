@@ -86,7 +86,8 @@ def test_labels_spread_along_the_surface_not_across_a_gap():
     lab[col <= 18] = 0
     lab[col >= 36] = 1
     allowed = np.ones((len(pts), 2), bool)
-    out = part_labels._propagate(g, part_labels._erode(g, lab, rings=1), allowed)
+    within = [part_labels._restrict(g, allowed[:, label]) for label in range(2)]
+    out = part_labels._propagate(within, part_labels._erode(g, lab, rings=1), allowed)
     assert (out[col <= 19] == 0).all() and (out[col >= 21] == 1).all()
 
 
