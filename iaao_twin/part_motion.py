@@ -230,13 +230,7 @@ def match_keypoints(Ps: np.ndarray, Ds: np.ndarray, Pe: np.ndarray, De: np.ndarr
 
 def kabsch(p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """(4, 4) least-squares rigid motion taking (n, 3) p onto (n, 3) q."""
-    cp, cq = p.mean(0), q.mean(0)
-    U, _, Vt = np.linalg.svd((p - cp).T @ (q - cq))
-    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(Vt.T @ U.T))])
-    T = np.eye(4)
-    T[:3, :3] = Vt.T @ D @ U.T
-    T[:3, 3] = cq - T[:3, :3] @ cp
-    return T
+    return kabsch_batch(p[None], q[None])[0]
 
 
 def kabsch_batch(p: np.ndarray, q: np.ndarray) -> np.ndarray:
