@@ -12,6 +12,7 @@ and pixel each point came from.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,6 +20,7 @@ import numpy as np
 
 from .cameras import backproject
 from .capture_format import CaptureState
+from .depth_filter import DepthFilterConfig, denoise
 from .errors import UserError
 
 SH_C0 = 0.28209479177387814  # zeroth spherical-harmonic constant (3DGS stores colour as (rgb-0.5)/C0)
@@ -111,22 +113,27 @@ def _edge_pixels(depth_m: np.ndarray, rel: float) -> np.ndarray:
 @dataclass
 class StateImages:
     """All views of one state in memory: depth_m (V, H, W) float32 (0 = none), mask (V, H, W) bool or
-    None, rgb (V, H, W, 3) uint8, K_cv (3, 3), T_world_cam_gl (V, 4, 4)."""
+    None, rgb (V, H, W, 3) uint8, K_cv (3, 3), T_world_cam_gl (V, 4, 4); noise_px (V,) each view's
+    estimated depth noise std in pixel footprints (nan = not estimated)."""
 
     depth_m: np.ndarray
     mask: np.ndarray | None
     rgb: np.ndarray
     K_cv: np.ndarray
     T_world_cam_gl: np.ndarray
+    noise_px: np.ndarray | None = None
 
 
 def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: float = 0.1,
-                      progress=None) -> tuple[PixelSamples, StateImages]:
+                      progress=None, depth_filter: DepthFilterConfig | None = DepthFilterConfig()
+                      ) -> tuple[PixelSamples, StateImages]:
     """Lift every object pixel of every view of `state` to world samples; also returns the images.
 
-    Object pixels come from the mask when the capture has one, else from valid depth. Pixels at depth
-    discontinuities (relative jump > edge_rel) and grazing pixels (|cos| of the view angle < min_cos) are
-    dropped: their depth is the least reliable on a real sensor.
+    Object pixels come from the mask when the capture has one, else from valid depth. Noisy depth is
+    smoothed first (depth_filter.denoise; None = never), and the images returned hold the smoothed depth.
+    Pixels at depth discontinuities (relative jump > edge_rel) and grazing pixels (|cos| of the view angle
+    < min_cos) are dropped: their depth is the least reliable on a real sensor.
+    The estimated noise of each view (pixel footprints, nan = unknown) is in the returned images.
     """
     V = len(state.frames)
     depths = np.zeros((V, state.h, state.w), dtype=np.float32)
@@ -136,54 +143,64 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
     fx = float(K[0, 0])
     out: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "colors", "normals", "footprint", "view",
                                                          "pixel")}
+
+    def read(i: int):
+        return state.load_depth_m(i), state.load_mask(i), state.load_rgb(i)
+
     views = range(len(state.frames))
+    noise = np.full(V, np.nan)
     ray = None
-    for i in (progress(views) if progress else views):
-        depth = state.load_depth_m(i)
-        mask = state.load_mask(i)
-        rgb_img = state.load_rgb(i)
-        depths[i], rgbs[i] = depth, rgb_img
-        if masks is not None and mask is not None:
-            masks[i] = mask
-        valid = (depth > 0) & np.isfinite(depth)
-        if mask is not None:
-            valid &= mask
-        normals_cv = image_normals(depth, K)
-        valid &= ~_edge_pixels(depth, edge_rel)
-        if ray is None:  # the unit viewing ray per pixel: the same for every view of the state
-            H, W = depth.shape
-            uu = (np.arange(W) + 0.5 - K[0, 2]) / K[0, 0]
-            vv = (np.arange(H) + 0.5 - K[1, 2]) / K[1, 1]
-            ray = np.stack(np.broadcast_arrays(uu[None, :], vv[:, None], np.ones((H, W))), axis=-1)
-            ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
-        # cos of the angle between the normal and the viewing ray
-        cos = -np.einsum("hwc,hwc->hw", ray, normals_cv)
-        valid &= cos > min_cos
-        T = state.frames[i].T_world_cam_gl
-        pts, idx = backproject(depth, K, T, valid)
-        if len(idx) == 0:
-            continue
-        n_cv = normals_cv.reshape(-1, 3)[idx]
-        n_gl = n_cv * np.array([1.0, -1.0, -1.0])
-        rgb = rgb_img.reshape(-1, 3)[idx].astype(np.float32) / 255.0
-        out["points"].append(pts.astype(np.float32))
-        out["colors"].append(rgb)
-        out["normals"].append((n_gl @ T[:3, :3].T).astype(np.float32))
-        out["footprint"].append((depth.reshape(-1)[idx] / fx).astype(np.float32))
-        out["view"].append(np.full(len(idx), i, dtype=np.int32))
-        out["pixel"].append(idx.astype(np.int64))
+    # PNG decoding releases the GIL: two reader threads keep ahead of the back-projection
+    pool = ThreadPoolExecutor(max_workers=2)
+    try:
+        loaded = pool.map(read, views)
+        for i in (progress(views) if progress else views):
+            depth, mask, rgb_img = next(loaded)
+            if depth_filter is not None:
+                depth, noise[i] = denoise(depth, fx, depth_filter)
+            depths[i], rgbs[i] = depth, rgb_img
+            if masks is not None and mask is not None:
+                masks[i] = mask
+            valid = (depth > 0) & np.isfinite(depth)
+            if mask is not None:
+                valid &= mask
+            normals_cv = image_normals(depth, K)
+            valid &= ~_edge_pixels(depth, edge_rel)
+            if ray is None:  # the unit viewing ray per pixel: the same for every view of the state
+                H, W = depth.shape
+                uu = (np.arange(W) + 0.5 - K[0, 2]) / K[0, 0]
+                vv = (np.arange(H) + 0.5 - K[1, 2]) / K[1, 1]
+                ray = np.stack(np.broadcast_arrays(uu[None, :], vv[:, None], np.ones((H, W))), axis=-1)
+                ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+            # cos of the angle between the normal and the viewing ray
+            cos = -np.einsum("hwc,hwc->hw", ray, normals_cv)
+            valid &= cos > min_cos
+            T = state.frames[i].T_world_cam_gl
+            pts, idx = backproject(depth, K, T, valid)
+            if len(idx) == 0:
+                continue
+            n_cv = normals_cv.reshape(-1, 3)[idx]
+            n_gl = n_cv * np.array([1.0, -1.0, -1.0])
+            rgb = rgb_img.reshape(-1, 3)[idx].astype(np.float32) / 255.0
+            out["points"].append(pts.astype(np.float32))
+            out["colors"].append(rgb)
+            out["normals"].append((n_gl @ T[:3, :3].T).astype(np.float32))
+            out["footprint"].append((depth.reshape(-1)[idx] / fx).astype(np.float32))
+            out["view"].append(np.full(len(idx), i, dtype=np.int32))
+            out["pixel"].append(idx.astype(np.int64))
+    finally:
+        pool.shutdown(cancel_futures=True)
     if not out["points"]:
         raise UserError(f"state {state.name}: no object pixel has valid depth in any view; "
                         "check the depth PNGs (millimetres, 0 = no measurement) and the masks")
-    images = StateImages(depths, masks, rgbs, K, np.stack([f.T_world_cam_gl for f in state.frames]))
+    images = StateImages(depths, masks, rgbs, K, np.stack([f.T_world_cam_gl for f in state.frames]), noise)
     return PixelSamples(**{k: np.concatenate(v) for k, v in out.items()}), images
 
 
-def voxel_keys(points: np.ndarray, voxel: float, normals: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+def voxel_keys(points: np.ndarray, voxel: float, normals: np.ndarray | None = None) -> np.ndarray:
     """Group (n, 3) points by voxel, and by normal direction when (n, 3) normals are given (one of six
     buckets: the dominant axis and its sign), so the two faces of a plate thinner than a voxel stay apart.
-    Returns (inverse (n,) group index per point, first (k,) one member of each group)."""
+    Returns (n,) the group index of each point, groups numbered 0..k-1 in key order."""
     q = np.floor(points / voxel).astype(np.int64)
     q -= q.min(axis=0)
     dims = q.max(axis=0) + 1
@@ -192,8 +209,15 @@ def voxel_keys(points: np.ndarray, voxel: float, normals: np.ndarray | None = No
         ax = np.argmax(np.abs(normals), axis=1)
         sign = normals[np.arange(len(normals)), ax] > 0
         key = key * 6 + ax * 2 + sign
-    _, first, inverse = np.unique(key, return_index=True, return_inverse=True)
-    return inverse, first
+    # one argsort instead of np.unique(return_inverse): same groups, half the time on millions of samples
+    order = np.argsort(key)
+    k = key[order]
+    new = np.empty(len(k), dtype=bool)
+    new[:1] = True
+    new[1:] = k[1:] != k[:-1]
+    inverse = np.empty(len(k), dtype=np.int64)
+    inverse[order] = np.cumsum(new) - 1
+    return inverse
 
 
 def fuse(samples: PixelSamples, voxel: float, min_obs: int = 1) -> tuple[Gaussians, np.ndarray]:
@@ -204,7 +228,7 @@ def fuse(samples: PixelSamples, voxel: float, min_obs: int = 1) -> tuple[Gaussia
     """
     if voxel <= 0:
         raise ValueError("voxel must be positive")
-    inv, _ = voxel_keys(samples.points.astype(np.float64), voxel, samples.normals)
+    inv = voxel_keys(samples.points.astype(np.float64), voxel, samples.normals)
     k = int(inv.max()) + 1
     cnt = np.bincount(inv, minlength=k).astype(np.float64)
 

@@ -61,7 +61,7 @@ def icp(src_pts, src_nrm, dst_pts, dst_nrm, init: np.ndarray, max_dist: float, i
     for _ in range(iters):
         p = src_pts @ T[:3, :3].T + T[:3, 3]
         n_src = src_nrm @ T[:3, :3].T
-        d, j = tree.query(p, k=k, distance_upper_bound=max_dist)
+        d, j = tree.query(p, k=k, distance_upper_bound=max_dist, workers=-1)
         d, j = d.reshape(len(p), k), j.reshape(len(p), k)
         ok = np.isfinite(d)
         jj = np.where(ok, j, 0)
@@ -138,7 +138,7 @@ def inlier_fraction(src: np.ndarray, T: np.ndarray, tree: cKDTree, tau: float) -
     """Fraction of (n, 3) src points that land within tau of the tree's points after T."""
     if len(src) == 0:
         return 0.0
-    d, _ = tree.query(src @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau)
+    d, _ = tree.query(src @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau, workers=-1)
     return float(np.mean(np.isfinite(d)))
 
 
@@ -155,7 +155,7 @@ def yaw_hypotheses(sup_s: np.ndarray, sup_e: np.ndarray, step_deg: float = 15.0)
 
 def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e: np.ndarray,
                  voxel: float, gravity: bool = True, seed: int = 0, max_points: int = 3000,
-                 max_tilt_deg: float = 10.0, tie: float = 0.0,
+                 max_tilt_deg: float = 10.0, tie: float = 0.01,
                  support_gate: float = 0.1) -> AlignResult:
     """Find T_start_from_end locked on the base (see the module docstring).
 
@@ -216,8 +216,10 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
         for T in starts:
             T = icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10, yaw_only=gravity)
             scored.append((score(T), T))
-    # exact ties (a perfectly symmetric body) go to the smallest rotation; `tie` > 0 widens that, which
-    # only suits captures whose cameras share the object's frame (it would undo a real --misalign turn)
+    # near ties (within `tie` of the points explained: a box-shaped body turned by 180 degrees matches its
+    # front to its back, and under depth noise the details that tell them apart are lost; measured on the
+    # noisy cabinet: 0.509 vs 0.508) go to the smallest rotation: an object is rarely turned round between
+    # two captures, and when it was, a symmetric body cannot tell anyway
     # the support decides which rigid group is the base (a lid larger than the body cannot win), then the
     # points explained decide among the hypotheses that land the support (a near-square body turned by 90
     # degrees lands its support slab about as well as the right alignment)
@@ -231,7 +233,7 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     T = best
     for k in (3.0, 1.5):
         T = icp(pts_e[::step], nrm_e[::step], pts_s, nrm_s, T, max_dist=k * voxel, iters=30, yaw_only=gravity)
-    d, _ = tree.query(pts_e @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau)
+    d, _ = tree.query(pts_e @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau, workers=-1)
     ok = np.isfinite(d)
     sup_full = support_mask(pts_e)
     supf = float(np.mean(ok[sup_full])) if gravity and sup_full.any() else float("nan")

@@ -62,7 +62,7 @@ def moved_mask(points: np.ndarray, other_points: np.ndarray, other_obs: StateIma
     points : (n, 3) in this state's world. other_points : (m, 3) the other state's points in THIS world
     frame. T_other_from_this : (4, 4) maps this world into the other state's world (for its cameras).
     """
-    d, _ = cKDTree(other_points).query(points, distance_upper_bound=tau)
+    d, _ = cKDTree(other_points).query(points, distance_upper_bound=tau, workers=-1)
     cand = np.flatnonzero(~np.isfinite(d))
     moved = np.zeros(len(points), dtype=bool)
     if len(cand) == 0:
@@ -218,7 +218,7 @@ def _explained_by(parts: list[MovingPart], pts: np.ndarray, tree: cKDTree, tol: 
     tol of moved end points (the tree's), else None: such points are no evidence of another part."""
     best, best_f = None, frac
     for k, p in enumerate(parts):
-        d, _ = tree.query(transform_points(p.T, pts), distance_upper_bound=tol)
+        d, _ = tree.query(transform_points(p.T, pts), distance_upper_bound=tol, workers=-1)
         f = float(np.mean(np.isfinite(d)))
         if f > best_f:
             best, best_f = k, f
@@ -255,9 +255,9 @@ def reassign(parts: list[MovingPart], ps, ns, moved_s, qe, ne, moved_e, voxel: f
     tree_e, tree_s = cKDTree(qe[E_idx]), cKDTree(ps[S_idx])
     tau = 2.0 * voxel
     for _ in range(rounds):
-        ds = np.stack([tree_e.query(transform_points(p.T, ps[S_idx]), distance_upper_bound=tau)[0]
+        ds = np.stack([tree_e.query(transform_points(p.T, ps[S_idx]), distance_upper_bound=tau, workers=-1)[0]
                        for p in parts], 1)
-        de = np.stack([tree_s.query(transform_points(np.linalg.inv(p.T), qe[E_idx]), distance_upper_bound=tau)[0]
+        de = np.stack([tree_s.query(transform_points(np.linalg.inv(p.T), qe[E_idx]), distance_upper_bound=tau, workers=-1)[0]
                        for p in parts], 1)
         ls = np.where(np.isfinite(ds).any(1), np.argmin(ds, 1), -1)
         le = np.where(np.isfinite(de).any(1), np.argmin(de, 1), -1)

@@ -44,7 +44,9 @@ def surface_graph(samples: PixelSamples, pixel_to_gauss: np.ndarray, points: np.
     stride = max(1, int(np.ceil(max(H, W) / max_px)))
     views = np.unique(np.linspace(0, V - 1, min(V, max_views)).round().astype(int))
     col, row = samples.pixel % W, samples.pixel // W
-    keep = np.isin(samples.view, views) & (col % stride == 0) & (row % stride == 0) & (pixel_to_gauss >= 0)
+    used = np.zeros(V, dtype=bool)
+    used[views] = True
+    keep = used[samples.view] & (col % stride == 0) & (row % stride == 0) & (pixel_to_gauss >= 0)
     idx = np.flatnonzero(keep)
     Hs, Ws = (H + stride - 1) // stride, (W + stride - 1) // stride
     vpos = np.searchsorted(views, samples.view[idx])
@@ -63,7 +65,9 @@ def surface_graph(samples: PixelSamples, pixel_to_gauss: np.ndarray, points: np.
         lo_all.append(np.minimum(a, b)[a != b])
         hi_all.append(np.maximum(a, b)[a != b])
     n = len(points)
-    pair = np.unique(np.concatenate(lo_all).astype(np.int64) * n + np.concatenate(hi_all))
+    # sort and drop repeats: np.unique's hashing (numpy 2.4) took seconds on these millions of pairs
+    pair = np.sort(np.concatenate(lo_all).astype(np.int64) * n + np.concatenate(hi_all))
+    pair = pair[np.r_[True, pair[1:] != pair[:-1]]] if len(pair) else pair
     lo, hi = pair // n, pair % n
     w = np.linalg.norm(points[lo] - points[hi], axis=1) + 1e-9
     return coo_matrix((np.r_[w, w], (np.r_[lo, hi], np.r_[hi, lo])), shape=(n, n)).tocsr()
@@ -191,7 +195,7 @@ def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill
     lab = lab.copy()
     decided, und = np.flatnonzero(lab >= 0), np.flatnonzero(lab < 0)
     if len(und) and len(decided):
-        _, nb = cKDTree(points[decided]).query(points[und], k=min(k, len(decided)))
+        _, nb = cKDTree(points[decided]).query(points[und], k=min(k, len(decided)), workers=-1)
         nb = nb.reshape(len(und), -1)
         votes = np.zeros((len(und), allowed.shape[1]))
         for j in range(nb.shape[1]):

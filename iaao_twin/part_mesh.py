@@ -86,7 +86,7 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
     t1 = time.perf_counter()
     meshes = {}
     for k in sorted(volumes):
-        m = _clean(volumes[k].extract_triangle_mesh(), cfg)
+        m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size)
         if m is not None:
             meshes[k] = m
     if timings is not None:
@@ -165,9 +165,12 @@ def _moved_camera(T_start_from_end: np.ndarray, T_world_cam_gl: np.ndarray) -> t
     return T, scale
 
 
-def _clean(mesh, cfg: PartMeshConfig):
-    """open3d TriangleMesh -> cleaned trimesh.Trimesh (vertex colours uint8), or None when empty."""
+def _clean(mesh, cfg: PartMeshConfig, voxel_size: float):
+    """open3d TriangleMesh (from a TSDF of voxel_size metres) -> cleaned trimesh.Trimesh (vertex colours
+    uint8), or None when empty."""
     import trimesh
+
+    o3d = import_open3d()
 
     mesh.remove_degenerate_triangles()
     mesh.remove_duplicated_triangles()
@@ -183,6 +186,11 @@ def _clean(mesh, cfg: PartMeshConfig):
     mesh.remove_triangles_by_mask(~keep[cluster])
     mesh.remove_unreferenced_vertices()
     if cfg.max_faces is not None and len(mesh.triangles) > cfg.max_faces:
+        if len(mesh.triangles) > 3 * cfg.max_faces:
+            # merge vertices on a grid of 1.5 voxels first: quadric decimation of a 330k-triangle base
+            # mesh (64 views at 512 px) alone took 3 s
+            mesh = mesh.simplify_vertex_clustering(
+                voxel_size=1.5 * voxel_size, contraction=o3d.geometry.SimplificationContraction.Quadric)
         mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(cfg.max_faces))
         mesh.remove_degenerate_triangles()
         mesh.remove_unreferenced_vertices()

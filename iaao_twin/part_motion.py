@@ -96,7 +96,7 @@ def matched(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: f
              k: int = 4) -> np.ndarray:
     """(n,) bool: points with a neighbour in the tree within tau whose normal agrees (cos > min_cos)."""
     k = min(k, tree.n)
-    d, j = tree.query(P, k=k, distance_upper_bound=tau)
+    d, j = tree.query(P, k=k, distance_upper_bound=tau, workers=-1)
     d, j = d.reshape(len(P), k), j.reshape(len(P), k)
     ok = np.isfinite(d)
     cos = np.einsum("nkc,nc->nk", Qn[np.where(ok, j, 0)], Pn)
@@ -160,17 +160,20 @@ def refine_motion(P: np.ndarray, P_n: np.ndarray, Q: np.ndarray, Q_n: np.ndarray
 
 
 def lift_keypoints(images, moved_pix: np.ndarray, T_out_from_world: np.ndarray, max_features: int = 0,
-                   contrast: float = 0.015) -> tuple[np.ndarray, np.ndarray]:
+                   contrast: float = 0.015, work_size: int = 256) -> tuple[np.ndarray, np.ndarray]:
     """SIFT keypoints on the moved pixels of every view, lifted to 3D with the depth.
 
     images : gaussians.StateImages; moved_pix : (V, H, W) bool; T_out_from_world (4, 4) maps the state's
-    world into the frame the points are returned in. Returns (points (k, 3), descriptors (k, 128) float32).
+    world into the frame the points are returned in. Images larger than work_size are detected on an
+    area-downsampled copy (integer factor): SIFT's pyramid on 64 views at 512 px cost 3.5 s, and the
+    lifted points are refined with ICP anyway. Returns (points (k, 3), descriptors (k, 128) float32).
     """
     import cv2
 
     sift = cv2.SIFT_create(nfeatures=max_features, contrastThreshold=contrast)
     V, H, W = images.depth_m.shape
     K = images.K_cv
+    f = max(1, int(np.ceil(max(H, W) / work_size)))
     pts, des_all = [], []
     kernel = np.ones((5, 5), np.uint8)
     for i in range(V):
@@ -183,10 +186,16 @@ def lift_keypoints(images, moved_pix: np.ndarray, T_out_from_world: np.ndarray, 
         r0, r1 = max(rows[0] - 24, 0), min(rows[-1] + 25, H)
         c0, c1 = max(cols[0] - 24, 0), min(cols[-1] + 25, W)
         gray = cv2.cvtColor(np.ascontiguousarray(images.rgb[i, r0:r1, c0:c1]), cv2.COLOR_RGB2GRAY)
-        kps, des = sift.detectAndCompute(gray, np.ascontiguousarray(m[r0:r1, c0:c1]))
+        mask = np.ascontiguousarray(m[r0:r1, c0:c1])
+        if f > 1:
+            size = ((c1 - c0) // f, (r1 - r0) // f)
+            gray = cv2.resize(gray[:size[1] * f, :size[0] * f], size, interpolation=cv2.INTER_AREA)
+            mask = cv2.resize(mask[:size[1] * f, :size[0] * f], size, interpolation=cv2.INTER_NEAREST)
+        kps, des = sift.detectAndCompute(gray, mask)
         if des is None or len(kps) == 0:
             continue
-        c = np.array([k.pt for k in kps]) + [c0, r0]
+        # a small pixel j covers full pixels f j .. f j + f - 1 (centres at integers): centre f j + (f - 1) / 2
+        c = np.array([k.pt for k in kps]) * f + (f - 1) / 2 + [c0, r0]
         c = np.clip(np.round(c).astype(int), 0, [W - 1, H - 1])
         z = images.depth_m[i, c[:, 1], c[:, 0]]
         ok = (z > 0) & moved_pix[i, c[:, 1], c[:, 0]]
@@ -270,7 +279,7 @@ def ransac_motions(p: np.ndarray, q: np.ndarray, thr: float, min_inliers: int = 
                 break
             chunk = s[start:start + step]
             T = kabsch_batch(p[chunk], q[chunk])  # (c, 4, 4)
-            moved = np.einsum("cij,nj->cni", T[:, :3, :3], p[rem]) + T[:, None, :3, 3]
+            moved = p[rem] @ np.swapaxes(T[:, :3, :3], 1, 2) + T[:, None, :3, 3]
             n_in = (np.linalg.norm(moved - q[rem], axis=2) < thr).sum(1)
             c = int(np.argmax(n_in))  # the first best, as a sequential loop would keep it
             if n_in[c] > best_n:
@@ -338,9 +347,10 @@ def coarse_scores(hyps: list[np.ndarray], P: np.ndarray, Pn: np.ndarray, tree: c
     normals (Qn (m, 3) the tree points' normals)."""
     n = len(P)
     H = np.stack(hyps)  # (h, 4, 4)
-    X = np.einsum("hij,nj->hni", H[:, :3, :3], P) + H[:, None, :3, 3]
-    Xn = np.einsum("hij,nj->hni", H[:, :3, :3], Pn)
-    d, j = tree.query(X.reshape(-1, 3), k=1, distance_upper_bound=tau)
+    Rt = np.swapaxes(H[:, :3, :3], 1, 2)  # batched matmul: einsum here cost seconds at 512 px
+    X = P @ Rt + H[:, None, :3, 3]
+    Xn = Pn @ Rt
+    d, j = tree.query(X.reshape(-1, 3), k=1, distance_upper_bound=tau, workers=-1)
     ok = np.isfinite(d)
     cos = np.einsum("nc,nc->n", Qn[np.where(ok, j, 0)], Xn.reshape(-1, 3))
     return (ok & (cos > 0.5)).reshape(len(hyps), n).sum(1)

@@ -162,6 +162,12 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         cap = load_capture(Path(cfg.capture))
     with timer("gaussians"):
         data, voxel = _stage_gaussians(cap, cfg)
+    for name, d in data.items():
+        noise = d.images.noise_px
+        smoothed = noise >= gs.DepthFilterConfig().min_noise_footprints
+        if smoothed.any():
+            notes.append(f"{name}: depth noise {np.nanmedian(noise):.2f} pixel footprints (median over views); "
+                         f"{int(smoothed.sum())} of {len(noise)} views smoothed before fusion")
     S, E = data["start"].g, data["end"].g
     with timer("global_align"):
         al = global_align.align_states(S.points, S.normals, E.points, E.normals, voxel, gravity=cfg.gravity,
@@ -278,7 +284,7 @@ def _fit_joints(P, Pn, lab_s, Q, lab_e, motions, parents, voxel, end_view, cfg, 
             notes.append(f"{names[k]} did not move measurably; kept as a rigid piece of its parent")
             continue
         moved = transform_points(motions[k], pts)
-        d, _ = tree_q.query(moved, distance_upper_bound=2 * voxel)
+        d, _ = tree_q.query(moved, distance_upper_bound=2 * voxel, workers=-1)
         ok = np.isfinite(d)
         rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("inf")
         obs_e, T_es, margin = end_view
