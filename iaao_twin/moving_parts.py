@@ -181,8 +181,8 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             T = T0
             for dist in (1.5 * tau, tau):
                 T = icp(ps[S], ns[S], qe[rem_e], ne[rem_e], T, max_dist=dist, iters=15, tree=tree)
-            in_s, in_e = part_motion.inliers(ps[sub_s], ns[sub_s], qe[sub_e], ne[sub_e], T, tau, tree_sub)
-            score = len(in_s) / f_s + len(in_e) / f_e
+            w_s, w_e = part_motion.fit_weight(ps[sub_s], ns[sub_s], qe[sub_e], ne[sub_e], T, tau, tree_sub)
+            score = w_s / f_s + w_e / f_e
             if best is None or score > best[0]:
                 best = (score, h, T)
         if best is None:
@@ -196,7 +196,9 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             continue
         same = _same_motion(parts, T, ps[S], tau)
         if same is None:
-            same = _explained_by(parts, ps[S], tree_all, 2 * tau)
+            same = _explained_by(parts, ps[S], tree_all, tau)
+        # within tau, not 2 tau: under depth noise a drawer beside a door landed 56% of its points within 2 tau
+        # of moved end points under the door's motion (29% within tau) and was merged into the door
         if same is not None:  # leftovers of a part found before (its rim, next to its hinge): merge them
             p = parts[same]
             p.idx_start, p.idx_end = np.union1d(p.idx_start, S), np.union1d(p.idx_end, E)

@@ -92,15 +92,22 @@ def rotation_angle_deg(T: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
 
 
-def matched(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
-             k: int = 4) -> np.ndarray:
-    """(n,) bool: points with a neighbour in the tree within tau whose normal agrees (cos > min_cos)."""
+def matched_distance(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
+                     k: int = 4) -> np.ndarray:
+    """(n,) distance from each (n, 3) point to its nearest tree point within tau whose normal agrees
+    (cos > min_cos), inf when there is none (of the k nearest)."""
     k = min(k, tree.n)
     d, j = tree.query(P, k=k, distance_upper_bound=tau, workers=-1)
     d, j = d.reshape(len(P), k), j.reshape(len(P), k)
     ok = np.isfinite(d)
     cos = np.einsum("nkc,nc->nk", Qn[np.where(ok, j, 0)], Pn)
-    return (ok & (cos > min_cos)).any(1)
+    return np.where(ok & (cos > min_cos), d, np.inf).min(1)
+
+
+def matched(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
+            k: int = 4) -> np.ndarray:
+    """(n,) bool: points with a neighbour in the tree within tau whose normal agrees (cos > min_cos)."""
+    return np.isfinite(matched_distance(P, Pn, tree, Qn, tau, min_cos, k))
 
 
 def inliers(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.ndarray, T: np.ndarray, tau: float,
@@ -111,6 +118,22 @@ def inliers(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.nda
     a = matched(TS, TSn, tree or cKDTree(target), target_n, tau, min_cos)
     b = matched(target, target_n, cKDTree(TS), TSn, tau, min_cos)
     return np.flatnonzero(a), np.flatnonzero(b)
+
+
+def fit_weight(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.ndarray, T: np.ndarray,
+               tau: float, tree: cKDTree | None = None, min_cos: float = 0.5) -> tuple[float, float]:
+    """How well T moves (n, 3) S onto (m, 3) target, both ways: sums of Tukey weights (1 - (d/tau)^2)^2
+    of the matched distances (as in `inliers`). A count of inliers cannot tell a tight fit from a loose
+    one: under depth noise a motion halfway between two similar drawers' put more points within tau than
+    either drawer's own motion (storage: 29,800 vs 23,300 inliers), but its residuals spread over the whole
+    tolerance (Tukey sums 8,300 vs 10,700 on the start side)."""
+    TS, TSn = transform_points(T, S), S_n @ T[:3, :3].T
+    w = []
+    for d in (matched_distance(TS, TSn, tree or cKDTree(target), target_n, tau, min_cos),
+              matched_distance(target, target_n, cKDTree(TS), TSn, tau, min_cos)):
+        d = d[np.isfinite(d)]
+        w.append(float(np.sum((1 - (d / tau) ** 2) ** 2)))
+    return w[0], w[1]
 
 
 def best_motion(S: np.ndarray, S_n: np.ndarray, E: np.ndarray, E_n: np.ndarray, target: np.ndarray,
