@@ -196,9 +196,9 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             continue
         same = _same_motion(parts, T, ps[S], tau)
         if same is None:
-            same = _explained_by(parts, ps[S], tree_all, tau)
-        # within tau, not 2 tau: under depth noise a drawer beside a door landed 56% of its points within 2 tau
-        # of moved end points under the door's motion (29% within tau) and was merged into the door
+            # 2 tau: a laptop lid's rim lands 63% of its points within 2 tau under the lid's motion, none within
+            # tau (under depth noise this also merged asym_desk's small drawer into its door: 56% / 29%)
+            same = _explained_by(parts, ps[S], tree_all, 2 * tau)
         if same is not None:  # leftovers of a part found before (its rim, next to its hinge): merge them
             p = parts[same]
             p.idx_start, p.idx_end = np.union1d(p.idx_start, S), np.union1d(p.idx_end, E)
