@@ -158,8 +158,7 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
     parts: list[MovingPart] = []
     size = float(np.linalg.norm(np.ptp(np.concatenate([ps, qe]), axis=0)))
     rng = np.random.default_rng(0)
-    all_e = rem_e.copy()
-    tree_all = cKDTree(qe[all_e])
+    tree_all = cKDTree(qe)
     rounds = 0
     while (len(parts) < max_parts and rounds < max_parts + 4 and len(rem_s) >= min_points
            and len(rem_e) >= min_points):
