@@ -158,7 +158,7 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
     parts: list[MovingPart] = []
     size = float(np.linalg.norm(np.ptp(np.concatenate([ps, qe]), axis=0)))
     rng = np.random.default_rng(0)
-    tree_all = cKDTree(qe)
+    tree_all, tree_moved = cKDTree(qe), cKDTree(qe[rem_e])
     rounds = 0
     while (len(parts) < max_parts and rounds < max_parts + 4 and len(rem_s) >= min_points
            and len(rem_e) >= min_points):
@@ -195,9 +195,7 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             continue
         same = _same_motion(parts, T, ps[S], tau)
         if same is None:
-            # 2 tau: a laptop lid's rim lands 63% of its points within 2 tau under the lid's motion, none within
-            # tau (under depth noise this also merged asym_desk's small drawer into its door: 56% / 29%)
-            same = _explained_by(parts, ps[S], tree_all, 2 * tau)
+            same = _explained_by(parts, ps[S], ns[S], tree_moved, tree_all, ne, tau)
         if same is not None:  # leftovers of a part found before (its rim, next to its hinge): merge them
             p = parts[same]
             p.idx_start, p.idx_end = np.union1d(p.idx_start, S), np.union1d(p.idx_end, E)
@@ -213,14 +211,21 @@ def _subsample(idx: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     return idx if len(idx) <= n else np.sort(rng.choice(idx, n, replace=False))
 
 
-def _explained_by(parts: list[MovingPart], pts: np.ndarray, tree: cKDTree, tol: float,
-                  frac: float = 0.5) -> int | None:
-    """Index of a found part whose motion already puts more than `frac` of the (n, 3) start points within
-    tol of moved end points (the tree's), else None: such points are no evidence of another part."""
+def _explained_by(parts: list[MovingPart], pts: np.ndarray, nrm: np.ndarray, tree_moved: cKDTree,
+                  tree_all: cKDTree, qn: np.ndarray, tau: float, frac: float = 0.5) -> int | None:
+    """Index of a found part whose motion already explains more than `frac` of the (n, 3) start points
+    (normals (n, 3)), else None: such points are no evidence of another part. Explained: within 2 tau of a
+    moved end point (tree_moved; a laptop lid's rim lands 63% of its points there, none within tau), or on
+    the end surface, moved or not, within tau with normals agreeing (tree_all, its normals qn (m, 3)): a
+    drawer's side wall slides onto itself, and leftovers of 12085's and 40147's drawers had become extra
+    parts moving twice as far. (Not "within 2 tau of any end point": that merged asym_desk's drawer into its
+    door.)"""
     best, best_f = None, frac
     for k, p in enumerate(parts):
-        d, _ = tree.query(transform_points(p.T, pts), distance_upper_bound=tol, workers=-1)
-        f = float(np.mean(np.isfinite(d)))
+        X, Xn = transform_points(p.T, pts), nrm @ p.T[:3, :3].T
+        d, _ = tree_moved.query(X, distance_upper_bound=2 * tau, workers=-1)
+        f = max(float(np.mean(np.isfinite(d))),
+                float(np.mean(part_motion.matched(X, Xn, tree_all, qn, tau, min_cos=0.5))))
         if f > best_f:
             best, best_f = k, f
     return best
