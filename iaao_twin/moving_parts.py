@@ -261,10 +261,10 @@ def reassign(parts: list[MovingPart], ps, ns, moved_s, qe, ne, moved_e, voxel: f
     tree_e, tree_s = cKDTree(qe[E_idx]), cKDTree(ps[S_idx])
     tau = 2.0 * voxel
     for _ in range(rounds):
-        ds = np.stack([tree_e.query(transform_points(p.T, ps[S_idx]), distance_upper_bound=tau, workers=-1)[0]
-                       for p in parts], 1)
-        de = np.stack([tree_s.query(transform_points(np.linalg.inv(p.T), qe[E_idx]), distance_upper_bound=tau, workers=-1)[0]
-                       for p in parts], 1)
+        ds = np.stack([tree_e.query(transform_points(p.T, ps[S_idx]), distance_upper_bound=tau,
+                                    workers=-1)[0] for p in parts], 1)
+        de = np.stack([tree_s.query(transform_points(np.linalg.inv(p.T), qe[E_idx]), distance_upper_bound=tau,
+                                    workers=-1)[0] for p in parts], 1)
         ls = np.where(np.isfinite(ds).any(1), np.argmin(ds, 1), -1)
         le = np.where(np.isfinite(de).any(1), np.argmin(de, 1), -1)
         new: list[MovingPart] = []
