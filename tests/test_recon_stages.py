@@ -226,3 +226,29 @@ def test_fit_weight_prefers_a_tight_fit_to_a_loose_one_with_as_many_inliers():
     assert n_loose > 0.9 * n_true
     assert w_true == pytest.approx(n_true, rel=1e-6)  # exact fit: every weight is 1
     assert w_loose < 0.75 * w_true
+
+
+def test_split_moving_does_not_swap_two_identical_drawers():
+    # two identical drawers side by side slide out by different amounts; "drawer A onto drawer B's end
+    # place" explains as many start points as A's own slide, and more end points when more of B is seen
+    # (41083: one drawer open wide at the start): of two hypotheses that explain the same end points from
+    # different start points, the smaller motion is taken
+    rng = np.random.default_rng(5)
+    a, a_n = _box_surface([0.0, 0.0, 0.0], [0.06, 0.25, 0.12], 0.006, rng)  # shorter than the slides
+    b, b_n = a + [0, 0.5, 0], a_n.copy()
+    T_a = joint_transform("prismatic", [0, 0, 0], [1, 0, 0], 0.12)
+    T_b = joint_transform("prismatic", [0, 0, 0], [1, 0, 0], 0.2)
+    seen = rng.random(len(a)) < 0.6  # A seen more than B at the start, less at the end
+    ps, ns = np.r_[a, b[seen]], np.r_[a_n, b_n[seen]]
+    qe, ne = np.r_[transform_points(T_a, a[seen]), transform_points(T_b, b)], np.r_[a_n[seen], b_n]
+    swap = np.eye(4)
+    swap[:3, 3] = [0.2, 0.5, 0]  # A's start onto B's end
+    truth = np.r_[np.zeros(len(a), int), np.ones(seen.sum(), int)]
+    parts = moving_parts.split_moving(ps, ns, np.ones(len(ps), bool), qe, ne, np.ones(len(qe), bool),
+                                      voxel=0.008, min_points=50, hypotheses=[swap, T_a, T_b])
+    assert len(parts) == 2
+    for p in parts:
+        owner = np.bincount(truth[p.idx_start], minlength=2)
+        assert owner.max() / owner.sum() > 0.97
+        T_true = T_a if owner.argmax() == 0 else T_b
+        assert np.linalg.norm(p.T[:3, 3] - T_true[:3, 3]) < 0.005
