@@ -180,11 +180,12 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             T = T0
             for dist in (1.5 * tau, tau):
                 T = icp(ps[S], ns[S], qe[rem_e], ne[rem_e], T, max_dist=dist, iters=15, tree=tree)
-            w_s, w_e = part_motion.fit_weight(ps[sub_s], ns[sub_s], qe[sub_e], ne[sub_e], T, tau, tree_sub)
-            cands.append((w_s / f_s + w_e / f_e, h, T))
+            d_s, d_e = part_motion.match_distances(ps[sub_s], ns[sub_s], qe[sub_e], ne[sub_e], T, tau, tree_sub)
+            score = part_motion.tukey_weight(d_s, tau) / f_s + part_motion.tukey_weight(d_e, tau) / f_e
+            cands.append((score, h, T, np.isfinite(d_s), np.isfinite(d_e)))
         if not cands:
             break
-        _, h, T = _least_swap(cands, ps[sub_s], ns[sub_s], qe[sub_e], ne[sub_e], tau, tree_sub)
+        _, h, T, _, _ = _least_swap(cands, ps[sub_s])
         in_s, in_e = part_motion.inliers(ps[rem_s], ns[rem_s], qe[rem_e], ne[rem_e], T, tau, tree)
         score, S, E = len(in_s) + len(in_e), rem_s[in_s], rem_e[in_e]
         if h < len(feats):
@@ -204,32 +205,32 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
     return parts, rem_s, rem_e
 
 
-def _least_swap(cands, S, S_n, E, E_n, tau, tree, tie: float = 0.3, overlap: float = 0.5):
-    """The best-scoring (score, h, T) of cands, unless a hypothesis scoring within `tie` of it explains the
-    same end points from other start points and moves them less: then that one. Two identical drawers can
-    swap places in the data (41083: start drawer 3 onto end drawer 2, 0.75 units, scored 15,100 against 11,100
-    for drawer 2's own 0.15 slide onto the same end points); alternatives that explain the same start points
-    too are estimates of one part's motion, and the score decides between them.
-    S, S_n (n, 3) / E, E_n (m, 3): the sampled moved points (start world), tree over E."""
+def _least_swap(cands, S: np.ndarray, tie: float = 0.3, overlap: float = 0.5):
+    """The best-scoring (score, h, T, in_s, in_e) of cands, unless a hypothesis scoring within `tie` of it
+    explains the same end points from other start points and moves them less: then that one. Two identical
+    drawers can swap places in the data (41083: start drawer 3 onto end drawer 2, 0.75 units, scored 15,100
+    against 11,100 for drawer 2's own 0.15 slide onto the same end points); alternatives that explain the
+    same start points too are estimates of one part's motion, and the score decides between them.
+    S (n, 3): the sampled moved start points; in_s (n,) / in_e (m,) bool: the sampled start / end points
+    each hypothesis explains."""
     best = max(cands, key=lambda c: c[0])
-    near = [c for c in cands if c[0] >= (1 - tie) * best[0] and c is not best]
-    if not near:
-        return best
 
-    def explained(T):
-        a, b = part_motion.inliers(S, S_n, E, E_n, T, tau, tree)
-        disp = float(np.mean(np.linalg.norm(transform_points(T, S[a]) - S[a], axis=1))) if len(a) else np.inf
-        return set(a.tolist()), set(b.tolist()), disp
+    def displacement(c) -> float:
+        P = S[c[3]]
+        return float(np.mean(np.linalg.norm(transform_points(c[2], P) - P, axis=1))) if len(P) else np.inf
 
-    def frac(x, y):
-        return len(x & y) / max(1, min(len(x), len(y)))
+    def frac(x: np.ndarray, y: np.ndarray) -> float:
+        return np.count_nonzero(x & y) / max(1, min(np.count_nonzero(x), np.count_nonzero(y)))
 
-    a0, b0, d0 = explained(best[2])
-    pick, pick_d = best, d0
-    for c in near:
-        a, b, d = explained(c[2])
-        if frac(b, b0) > overlap and frac(a, a0) < overlap and d < pick_d:
-            pick, pick_d = c, d
+    pick, pick_d = best, None
+    for c in cands:
+        if c is best or c[0] < (1 - tie) * best[0]:
+            continue
+        if frac(c[4], best[4]) > overlap and frac(c[3], best[3]) < overlap:
+            pick_d = displacement(pick) if pick_d is None else pick_d
+            d = displacement(c)
+            if d < pick_d:
+                pick, pick_d = c, d
     return pick
 
 

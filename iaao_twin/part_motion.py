@@ -110,14 +110,28 @@ def matched(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: f
     return np.isfinite(matched_distance(P, Pn, tree, Qn, tau, min_cos, k))
 
 
+def match_distances(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.ndarray, T: np.ndarray,
+                    tau: float, tree: cKDTree | None = None, min_cos: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Both ways, the matched distances (matched_distance: within tau, normals agreeing, inf = none) of
+    (n, 3) S moved by T to (m, 3) target (tree over target, if given), and of target to T S.
+    Returns ((n,), (m,))."""
+    TS, TSn = transform_points(T, S), S_n @ T[:3, :3].T
+    return (matched_distance(TS, TSn, tree or cKDTree(target), target_n, tau, min_cos),
+            matched_distance(target, target_n, cKDTree(TS), TSn, tau, min_cos))
+
+
 def inliers(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.ndarray, T: np.ndarray, tau: float,
             tree: cKDTree | None = None, min_cos: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
     """Indices of (n, 3) S that land within tau of (m, 3) target after T with agreeing normals, and of
     target within tau of T S. Normals decide between the two faces of a plate and reject flipped fits."""
-    TS, TSn = transform_points(T, S), S_n @ T[:3, :3].T
-    a = matched(TS, TSn, tree or cKDTree(target), target_n, tau, min_cos)
-    b = matched(target, target_n, cKDTree(TS), TSn, tau, min_cos)
-    return np.flatnonzero(a), np.flatnonzero(b)
+    d_s, d_t = match_distances(S, S_n, target, target_n, T, tau, tree, min_cos)
+    return np.flatnonzero(np.isfinite(d_s)), np.flatnonzero(np.isfinite(d_t))
+
+
+def tukey_weight(d: np.ndarray, tau: float) -> float:
+    """Sum of the Tukey weights (1 - (d/tau)^2)^2 of the finite distances in d (inf = unmatched)."""
+    d = d[np.isfinite(d)]
+    return float(np.sum((1 - (d / tau) ** 2) ** 2))
 
 
 def fit_weight(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.ndarray, T: np.ndarray,
@@ -127,13 +141,8 @@ def fit_weight(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.
     one: under depth noise a motion halfway between two similar drawers' put more points within tau than
     either drawer's own motion (storage: 29,800 vs 23,300 inliers), but its residuals spread over the whole
     tolerance (Tukey sums 8,300 vs 10,700 on the start side)."""
-    TS, TSn = transform_points(T, S), S_n @ T[:3, :3].T
-    w = []
-    for d in (matched_distance(TS, TSn, tree or cKDTree(target), target_n, tau, min_cos),
-              matched_distance(target, target_n, cKDTree(TS), TSn, tau, min_cos)):
-        d = d[np.isfinite(d)]
-        w.append(float(np.sum((1 - (d / tau) ** 2) ** 2)))
-    return w[0], w[1]
+    d_s, d_t = match_distances(S, S_n, target, target_n, T, tau, tree, min_cos)
+    return tukey_weight(d_s, tau), tukey_weight(d_t, tau)
 
 
 def best_motion(S: np.ndarray, S_n: np.ndarray, E: np.ndarray, E_n: np.ndarray, target: np.ndarray,
