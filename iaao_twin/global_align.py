@@ -9,11 +9,14 @@ is refined with point-to-plane ICP (turning about z only, the slab height kept w
 scored first by how well it lands the end's support slab on the start's: the hypotheses within
 `support_gate` of the best one then compete on the fraction of all points they explain. Without the
 gravity prior the score is the fraction of points explained (the largest rigid group is the base).
+Both states stand on the same ground: a fit that lifts the object off it (vertical walls leave the
+height free, and a lid pulls it up) is refitted at the ground's height. A symmetric body explains
+several turns about as well; those are returned as alternatives, for the moving parts to decide.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -23,13 +26,18 @@ from scipy.spatial.transform import Rotation
 @dataclass
 class AlignResult:
     """T_start_from_end (4, 4): end-state world -> start-state world. Fractions are of points within
-    2 voxels after alignment; support_fraction is that of the support slab (nan without gravity)."""
+    2 voxels after alignment; support_fraction is that of the support slab (nan without gravity).
+    alternatives: (4, 4) T_start_from_end of other, clearly different rotations that explain almost as
+    many points (within `ambiguity` of the best, at most `max_alternatives`, fitted like the chosen one):
+    a symmetric body leaves them open, and only the moving parts they imply can tell them apart
+    (reconstruct tries them)."""
 
     T_start_from_end: np.ndarray
     inlier_fraction: float
     support_fraction: float
     rmse: float
     n_hypotheses: int
+    alternatives: list[np.ndarray] = field(default_factory=list)
 
 
 def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
@@ -134,6 +142,12 @@ def support_mask(points: np.ndarray, rel: float = 0.025) -> np.ndarray:
     return z < lo + rel * max(hi - lo, 1e-9)
 
 
+def ground_height(points: np.ndarray) -> float:
+    """Height of the ground under (n, 3) points standing on it: a low percentile of z (measured within
+    1.3 voxels between the states of every shared asset and built-in scene but the stapler)."""
+    return float(np.percentile(points[:, 2], 0.5))
+
+
 def inlier_fraction(src: np.ndarray, T: np.ndarray, tree: cKDTree, tau: float) -> float:
     """Fraction of (n, 3) src points that land within tau of the tree's points after T."""
     if len(src) == 0:
@@ -156,11 +170,15 @@ def yaw_hypotheses(sup_s: np.ndarray, sup_e: np.ndarray, step_deg: float = 15.0)
 def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e: np.ndarray,
                  voxel: float, gravity: bool = True, seed: int = 0, max_points: int = 3000,
                  max_tilt_deg: float = 10.0, tie: float = 0.01,
-                 support_gate: float = 0.1) -> AlignResult:
+                 support_gate: float = 0.1, ground_tol: float = 2.5, ground_gate: float = 0.1,
+                 ambiguity: float = 0.05, distinct_deg: float = 10.0, max_alternatives: int = 3) -> AlignResult:
     """Find T_start_from_end locked on the base (see the module docstring).
 
     pts_s, nrm_s : (n, 3) start-state points and normals; pts_e, nrm_e : (m, 3) end-state ones.
     voxel : the fusion voxel size (metres); tolerances are multiples of it.
+    ground_tol : voxels a fit may lift the object off the ground (the ground estimate is within 1.3);
+    ground_gate : ground heights differing by more than this fraction of the height are not trusted.
+    ambiguity, distinct_deg, max_alternatives : which other turns are returned as alternatives.
     """
     rng = np.random.default_rng(seed)
 
@@ -175,6 +193,20 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     tau = 2.0 * voxel
     tree_s_coarse = cKDTree(cs)
     sup_s, sup_e = support_mask(cs), support_mask(ce)
+    dz_ground = ground_height(pts_s) - ground_height(pts_e)
+    # the lowest points may not be the base's in both states (103100's stapler stands on its arm in one):
+    # then the ground heights differ by much more than the estimate's error and tell nothing
+    use_ground = gravity and abs(dz_ground) <= ground_gate * np.ptp(pts_s[:, 2])
+
+    def grounded(T0: np.ndarray, T: np.ndarray, refit) -> np.ndarray:
+        """T, fitted from T0; if T lifted the object off the ground it stands on (more than ground_tol
+        voxels: vertical walls leave the height free, and 100015's pot body slid up with its lid),
+        refit(T0 at the ground's height) instead, which keeps that height."""
+        if not use_ground or abs(T[2, 3] - dz_ground) <= ground_tol * voxel:
+            return T
+        U = T0.copy()
+        U[2, 3] = dz_ground
+        return refit(U)
 
     hyps = [np.eye(4)]
     if gravity:
@@ -182,7 +214,12 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     n_yaw = len(hyps) - 1
     feat_e, feat_s = fpfh_features(ce, cne, coarse), fpfh_features(cs, cns, coarse)
     for k in range(2):
-        hyps.append(fpfh_ransac(ce, cne, cs, cns, coarse, seed=seed + k, src_feat=feat_e, dst_feat=feat_s))
+        T = fpfh_ransac(ce, cne, cs, cns, coarse, seed=seed + k, src_feat=feat_e, dst_feat=feat_s).copy()
+        if gravity:
+            # upright in both states: the ICP below only turns about z and would keep a coarse match's
+            # tilt (a noisy pot's 2.4 degree tilt explained 78 % of its points against 72 % for the truth)
+            T[:3, :3] = rot_z(np.arctan2(T[1, 0], T[0, 0]))[:3, :3]
+        hyps.append(T)
 
     tree = cKDTree(pts_s)
     tree_sup = cKDTree(cs[sup_s])
@@ -214,7 +251,9 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
             T = icp(ce, cne, cs, cns, T, max_dist=dist, iters=15, yaw_only=gravity)
         starts.append(T)
         for T in starts:
-            T = icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10, yaw_only=gravity)
+            T = grounded(T, icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10, yaw_only=gravity),
+                         lambda U: icp(ce, cne, cs, cns, U, max_dist=3 * voxel, iters=10, yaw_only=True,
+                                       fix_z=True))
             scored.append((score(T), T))
     # near ties (within `tie` of the points explained: a box-shaped body turned by 180 degrees matches its
     # front to its back, and under depth noise the details that tell them apart are lost; measured on the
@@ -227,15 +266,30 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     gated = [(sc[1], T) for sc, T in scored if sc[0] >= best_sup - support_gate]
     top = max(a for a, _ in gated)
     near = [T for a, T in gated if a >= top - tie]
-    best = min(near, key=lambda T: np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
+    best = min(near, key=_angle)
+    alternatives: list[np.ndarray] = []
+    for a, T in sorted(gated, key=lambda x: -x[0]):
+        distinct = all(_angle(T[:3, :3] @ U[:3, :3].T) > np.deg2rad(distinct_deg) for U in [best] + alternatives)
+        if len(alternatives) < max_alternatives and a >= top - ambiguity and distinct:
+            alternatives.append(T)
     # fine: many points, tightening tolerance (the robust kernel leaves moved parts out)
     step = max(1, len(pts_e) // (4 * max_points))
-    T = best
-    for k in (3.0, 1.5):
-        T = icp(pts_e[::step], nrm_e[::step], pts_s, nrm_s, T, max_dist=k * voxel, iters=30, yaw_only=gravity)
+
+    def fine(T, **kw):
+        for k in (3.0, 1.5):
+            T = icp(pts_e[::step], nrm_e[::step], pts_s, nrm_s, T, max_dist=k * voxel, iters=30, **kw)
+        return T
+
+    T, *alternatives = [grounded(U, fine(U, yaw_only=gravity), lambda V: fine(V, yaw_only=True, fix_z=True))
+                        for U in [best] + alternatives]
     d, _ = tree.query(pts_e @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau, workers=-1)
     ok = np.isfinite(d)
     sup_full = support_mask(pts_e)
     supf = float(np.mean(ok[sup_full])) if gravity and sup_full.any() else float("nan")
     return AlignResult(T, float(ok.mean()), supf, float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else np.nan,
-                       len(hyps))
+                       len(hyps), alternatives)
+
+
+def _angle(T: np.ndarray) -> float:
+    """Rotation angle (radians) of the (3, 3) or (4, 4) matrix T."""
+    return float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))

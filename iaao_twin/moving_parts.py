@@ -62,14 +62,24 @@ def moved_mask(points: np.ndarray, other_points: np.ndarray, other_obs: StateIma
     points : (n, 3) in this state's world. other_points : (m, 3) the other state's points in THIS world
     frame. T_other_from_this : (4, 4) maps this world into the other state's world (for its cameras).
     """
+    return change_masks(points, other_points, other_obs, T_other_from_this, tau, margin, min_free)[0]
+
+
+def change_masks(points: np.ndarray, other_points: np.ndarray, other_obs: StateImages,
+                 T_other_from_this: np.ndarray, tau: float, margin: float, min_free: int = 2
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(moved (n,), hidden (n,)) bool: as moved_mask; hidden: no point of the other state near it and no
+    view of the other state saw its place (a lid that closed lies under where it was open)."""
     d, _ = cKDTree(other_points).query(points, distance_upper_bound=tau, workers=-1)
     cand = np.flatnonzero(~np.isfinite(d))
     moved = np.zeros(len(points), dtype=bool)
+    hidden = np.zeros(len(points), dtype=bool)
     if len(cand) == 0:
-        return moved
+        return moved, hidden
     free, occ = visibility_votes(transform_points(T_other_from_this, points[cand]), other_obs, margin)
     moved[cand] = (free >= min_free) & (free > occ)
-    return moved
+    hidden[cand] = (free + occ) == 0
+    return moved, hidden
 
 
 def dbscan(points: np.ndarray, eps: float, min_points: int = 4) -> np.ndarray:

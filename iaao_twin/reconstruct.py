@@ -1,7 +1,8 @@
 """The reconstruction pipeline: a capture folder in, a twin folder out (issue 3, DESIGN.md).
 
 Stages run here: 1 Gaussians per state, 5 global alignment (base locked on the support), 6 moving-part
-discovery (free-space change detection + sequential rigid fitting), 7 per-part motion (3D), 8 joint
+discovery (free-space change detection + sequential rigid fitting; once per alignment when a symmetric
+body leaves several, keeping the simplest explanation), 7 per-part motion (3D), 8 joint
 models, part labels of every point of both states (part_labels), 9 part meshes (part_mesh's TSDF over both
 states), 10 kinematic tree. Not yet wired in: stages 2-4
 (mask proposals, association); the 2D-3D refinement of stage 7 is optional (--refine-2d3d). Part motions
@@ -172,22 +173,15 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     with timer("global_align"):
         al = global_align.align_states(S.points, S.normals, E.points, E.normals, voxel, gravity=cfg.gravity,
                                        seed=cfg.seed)
-    G = al.T_start_from_end
-    Q = transform_points(G, E.points)
-    Qn = E.normals @ G[:3, :3].T
     tau, margin = 2.0 * voxel, 3.0 * voxel
     min_points = max(20, int(cfg.min_part_fraction * min(S.n, E.n)))
     with timer("moving_parts"):
-        moved_s = moving_parts.moved_mask(S.points, Q, data["end"].images, np.linalg.inv(G), tau, margin)
-        moved_e = moving_parts.moved_mask(Q, S.points, data["start"].images, np.eye(4), tau, margin)
-        hyps = []
-        if cfg.features and moved_s.any() and moved_e.any():
-            fm = part_motion.feature_motions(data["start"].images, _moved_pixels(data["start"], moved_s),
-                                             data["end"].images, _moved_pixels(data["end"], moved_e), G, voxel,
-                                             seed=cfg.seed)
-            hyps = [T for T, _ in fm]
-        found = moving_parts.split_moving(S.points, S.normals, moved_s, Q, Qn, moved_e, voxel, min_points,
-                                          cfg.max_parts, cfg.seed, hypotheses=hyps)
+        tries = [_find_parts(data, G, voxel, min_points, cfg) for G in [al.T_start_from_end] + al.alternatives]
+        G, found, Q, Qn, _, _ = tries[_simplest(tries, S.points, S.n + E.n)]
+        if len(tries) > 1:
+            notes.append(f"global alignment: {len(tries)} rotations explain the base about as well (a symmetric "
+                         f"body); kept the one whose moving parts explain the data with the least motion, "
+                         f"{np.degrees(global_align._angle(G)):.1f} deg")
     with timer("part_motion"):
         motions = [np.eye(4)]
         for p in found:
@@ -249,10 +243,65 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             summary_plot.write_summary(tmp / "summary.png", S.points, lab_s, Q, lab_e, joints, G, part_names)
         twin.timings = dict(timer.timings)
         twin.extra = {"voxel": voxel, "alignment": {"inlier_fraction": al.inlier_fraction,
-                                                    "support_fraction": al.support_fraction},
+                                                    "support_fraction": al.support_fraction,
+                                                    "rotations_tried": 1 + len(al.alternatives)},
                       "tree": tree_parents}
         save_twin(twin, tmp)
     return ReconstructResult(twin, Path(cfg.out), lab_s, lab_e, timer.timings, notes)
+
+
+def _find_parts(data: dict[str, StateData], G: np.ndarray, voxel: float, min_points: int,
+                cfg: ReconstructConfig, one_sided: float = 0.1):
+    """Stage 6 for one global alignment G (T_start_from_end (4, 4)): (G, moving parts, the end points
+    (m, 3) and normals (m, 3) mapped into the start world, moved start (n,) / end (m,) masks)."""
+    S, E = data["start"].g, data["end"].g
+    Q = transform_points(G, E.points)
+    Qn = E.normals @ G[:3, :3].T
+    tau, margin = 2.0 * voxel, 3.0 * voxel
+    moved_s, hidden_s = moving_parts.change_masks(S.points, Q, data["end"].images, np.linalg.inv(G), tau, margin)
+    moved_e, hidden_e = moving_parts.change_masks(Q, S.points, data["start"].images, np.eye(4), tau, margin)
+    # one-sided evidence: a lid that closed leaves its open place empty (moved at the start) but lies where
+    # no start camera could look (hidden at the end, 100015: 19,800 moved start points, 500 end ones); the
+    # hidden points then stand in as the other side of the motion. Only then: every other shared asset and
+    # built-in scene has ratios of 0.2 or more, and at 0.2 (storage) the hidden points gave an extra part
+    pool_s, pool_e = moved_s, moved_e
+    if np.count_nonzero(moved_e) < one_sided * np.count_nonzero(moved_s):
+        pool_e = moved_e | hidden_e
+    elif np.count_nonzero(moved_s) < one_sided * np.count_nonzero(moved_e):
+        pool_s = moved_s | hidden_s
+    hyps = []
+    if cfg.features and pool_s.any() and pool_e.any():
+        fm = part_motion.feature_motions(data["start"].images, _moved_pixels(data["start"], pool_s),
+                                         data["end"].images, _moved_pixels(data["end"], pool_e), G, voxel,
+                                         seed=cfg.seed)
+        hyps = [T for T, _ in fm]
+    found = moving_parts.split_moving(S.points, S.normals, pool_s, Q, Qn, pool_e, voxel, min_points,
+                                      cfg.max_parts, cfg.seed, hypotheses=hyps)
+    return G, found, Q, Qn, moved_s, moved_e
+
+
+def _simplest(tries, P: np.ndarray, n_points: int, tie: float = 0.01) -> int:
+    """Index of the simplest of several (G, parts, Q, Qn, moved_s, moved_e) explanations of the states
+    (one per global alignment of a symmetric body): the fewest moved points that no part explains (within
+    `tie` of all n_points), then the least motion, the mean distance the start points P (n, 3) travel in
+    the world between the captures (the base's own turn included: a box turned round with its flaps
+    swapped explains the data as well as its flaps opening, 100129)."""
+    if len(tries) == 1:
+        return 0
+    unexplained, travel = [], []
+    for G, parts, _, _, moved_s, moved_e in tries:
+        got_s = np.zeros(len(moved_s), bool)
+        got_e = np.zeros(len(moved_e), bool)
+        T_world = np.repeat(np.linalg.inv(G)[None], len(P), axis=0)  # start world -> end world, per point
+        for p in parts:
+            got_s[p.idx_start] = True
+            got_e[p.idx_end] = True
+            T_world[p.idx_start] = np.linalg.inv(G) @ p.T
+        unexplained.append((np.count_nonzero(moved_s & ~got_s) + np.count_nonzero(moved_e & ~got_e)) / n_points)
+        moved = np.einsum("nij,nj->ni", T_world[:, :3, :3], P) + T_world[:, :3, 3]
+        travel.append(float(np.mean(np.linalg.norm(moved - P, axis=1))))
+    best = min(unexplained)
+    return min((k for k in range(len(tries)) if unexplained[k] <= best + tie), key=lambda k: travel[k])
 
 
 def part_label(model: joint_fit.JointModel, points: np.ndarray) -> str:

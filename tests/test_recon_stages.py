@@ -252,3 +252,93 @@ def test_split_moving_does_not_swap_two_identical_drawers():
         assert owner.max() / owner.sum() > 0.97
         T_true = T_a if owner.argmax() == 0 else T_b
         assert np.linalg.norm(p.T[:3, 3] - T_true[:3, 3]) < 0.005
+
+
+def _cylinder_wall(radius, z0, z1, step, rng):
+    """(n, 3) points and outward (n, 3) normals on the side wall of a vertical cylinder (no bottom)."""
+    n = int(2 * np.pi * radius * (z1 - z0) / step ** 2)
+    phi, z = rng.random(n) * 2 * np.pi, z0 + rng.random(n) * (z1 - z0)
+    nrm = np.c_[np.cos(phi), np.sin(phi), np.zeros(n)]
+    return np.c_[radius * nrm[:, :2], z], nrm
+
+
+def _disk(radius, z, step, rng):
+    n = int(np.pi * radius ** 2 / step ** 2)
+    r, phi = radius * np.sqrt(rng.random(n)), rng.random(n) * 2 * np.pi
+    return np.c_[r * np.cos(phi), r * np.sin(phi), np.full(n, z)], np.tile([0.0, 0.0, 1.0], (n, 1))
+
+
+def test_global_alignment_keeps_a_pot_on_the_ground_when_its_lid_lifts():
+    # a pot's vertical wall leaves the height free and its lid is its largest flat face: fitting all points
+    # lifts the body with the lid (100015); both states stand on the same ground, so the height is kept
+    rng = np.random.default_rng(7)
+    W, WN = _cylinder_wall(0.3, 0.0, 0.4, 0.008, rng)
+    H, HN = _box_surface([0.3, -0.08, 0.2], [0.45, 0.08, 0.32], 0.008, rng)  # a handle: the pot has one yaw
+    L, LN = _disk(0.31, 0.405, 0.006, rng)
+    K, KN = _box_surface([-0.04, -0.04, 0.405], [0.04, 0.04, 0.45], 0.006, rng)
+    lid_p, lid_n = np.r_[L, K], np.r_[LN, KN]
+    lift = np.array([0.0, 0.0, 0.022])  # within the last fit's reach (3 voxels), beyond the ground's 2.5
+    start_p, start_n = np.r_[W, H, lid_p], np.r_[WN, HN, lid_n]
+    end_p, end_n = np.r_[W, H, lid_p + lift], start_n.copy()
+    r = global_align.align_states(start_p, start_n, end_p, end_n, voxel=0.008)
+    assert part_motion.rotation_angle_deg(r.T_start_from_end) < 0.5
+    assert abs(r.T_start_from_end[2, 3]) < 0.008
+
+
+def test_global_alignment_offers_the_turns_of_a_symmetric_body():
+    # a box body looks the same turned by 180 degrees: both turns are offered, the smaller one first
+    rng = np.random.default_rng(8)
+    B, BN = _box_surface([-0.3, -0.2, 0.0], [0.3, 0.2, 0.3], 0.008, rng)
+    F, FN = _box_surface([-0.28, 0.2, 0.3], [0.28, 0.21, 0.5], 0.008, rng)  # a flap on one edge, opened
+    flap = joint_transform("revolute", [0, 0.2, 0.3], [1, 0, 0], np.deg2rad(60))
+    start_p, start_n = np.r_[B, F], np.r_[BN, FN]
+    end_p, end_n = np.r_[B, transform_points(flap, F)], np.r_[BN, FN @ flap[:3, :3].T]
+    r = global_align.align_states(start_p, start_n, end_p, end_n, voxel=0.008)
+    assert part_motion.rotation_angle_deg(r.T_start_from_end) < 0.5
+    turns = sorted(part_motion.rotation_angle_deg(T) for T in r.alternatives)
+    assert turns and abs(turns[-1] - 180) < 1.0
+
+
+def test_simplest_explanation_prefers_the_unturned_body():
+    # two explanations of the same data: the body still with its flap opening, or the body turned round
+    # with the flap's motion making up for it; both explain every moved point, the first moves less
+    from iaao_twin.reconstruct import _simplest
+
+    rng = np.random.default_rng(9)
+    P, _ = _box_surface([-0.3, -0.2, 0.0], [0.3, 0.2, 0.3], 0.01, rng)
+    flap = np.arange(50)
+    moved = np.zeros(len(P), bool)
+    moved[flap] = True
+    T_open = joint_transform("revolute", [0, 0.2, 0.3], [1, 0, 0], np.deg2rad(60))
+    turn = _rigid([0, 0, np.pi], [0, 0, 0])
+    still = (np.eye(4), [moving_parts.MovingPart(T_open, flap, flap, 100)], None, None, moved, moved)
+    turned = (turn, [moving_parts.MovingPart(turn @ T_open, flap, flap, 100)], None, None, moved, moved)
+    assert _simplest([turned, still], P, 2 * len(P)) == 1
+    # unless the unturned body leaves moved points unexplained
+    lost = (np.eye(4), [], None, None, moved, moved)
+    assert _simplest([turned, lost], P, len(flap)) == 0
+
+
+def test_a_closed_lid_is_hidden_not_moved_and_still_found():
+    # a lid 10 cm above the floor at the start lies on it at the end, seen by one camera from above: the
+    # open lid's place is empty at the end (moved), the closed lid lies where no start camera could look
+    # (hidden, not moved); with the hidden points standing in for the end side, the lid's motion is found
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    T = np.eye(4)
+    T[2, 3] = 1.0  # two views from above (a point needs two free views to count as moved)
+    images = {z: gs.StateImages(depth_m=np.full((2, 64, 64), 0.98 - z, np.float32),
+                                mask=np.ones((2, 64, 64), bool), rgb=np.zeros((2, 64, 64, 3), np.uint8), K_cv=K,
+                                T_world_cam_gl=np.stack([T, T]))
+              for z in (0.1, 0.0)}
+    rng = np.random.default_rng(4)
+    lid, lid_n = _box_surface([-0.2, -0.2, 0.0], [0.2, 0.2, 0.02], 0.008, rng)
+    top = lid_n[:, 2] > 0.5  # what the camera sees
+    ps, ns = lid[top] + [0, 0, 0.1], lid_n[top]
+    qe, ne = lid[top], lid_n[top]
+    moved_s, hidden_s = moving_parts.change_masks(ps, qe, images[0.0], np.eye(4), 0.016, 0.024)
+    moved_e, hidden_e = moving_parts.change_masks(qe, ps, images[0.1], np.eye(4), 0.016, 0.024)
+    assert moved_s.all() and not hidden_s.any()
+    assert not moved_e.any() and hidden_e.all()
+    parts = moving_parts.split_moving(ps, ns, moved_s, qe, ne, moved_e | hidden_e, voxel=0.008, min_points=50)
+    assert len(parts) == 1
+    assert np.allclose(parts[0].T[:3, 3], [0, 0, -0.1], atol=0.002)
