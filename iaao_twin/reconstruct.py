@@ -176,12 +176,12 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     tau, margin = 2.0 * voxel, 3.0 * voxel
     min_points = max(20, int(cfg.min_part_fraction * min(S.n, E.n)))
     with timer("moving_parts"):
-        tries = [_find_parts(data, G, voxel, min_points, cfg) for G in [al.T_start_from_end] + al.alternatives]
-        G, found, Q, Qn, _, _ = tries[_simplest(tries, S.points, S.n + E.n)]
-        if len(tries) > 1:
-            notes.append(f"global alignment: {len(tries)} rotations explain the base about as well (a symmetric "
-                         f"body); kept the one whose moving parts explain the data with the least motion, "
-                         f"{np.degrees(global_align._angle(G)):.1f} deg")
+        ex, n_tried = _explain_states(data, al, voxel, min_points, cfg)
+        G, found, Q, Qn = ex.G, ex.parts, ex.Q, ex.Qn
+        if al.alternatives:
+            notes.append(f"global alignment: {1 + len(al.alternatives)} turns explain the base about as well "
+                         f"(a symmetric body), {n_tried} worked out; kept the one whose moving parts explain "
+                         f"the data with the least motion, {part_motion.rotation_angle_deg(G):.1f} deg")
     with timer("part_motion"):
         motions = [np.eye(4)]
         for p in found:
@@ -244,21 +244,89 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         twin.timings = dict(timer.timings)
         twin.extra = {"voxel": voxel, "alignment": {"inlier_fraction": al.inlier_fraction,
                                                     "support_fraction": al.support_fraction,
-                                                    "rotations_tried": 1 + len(al.alternatives)},
+                                                    "turns_offered": 1 + len(al.alternatives),
+                                                    "turns_worked_out": n_tried},
                       "tree": tree_parents}
         save_twin(twin, tmp)
     return ReconstructResult(twin, Path(cfg.out), lab_s, lab_e, timer.timings, notes)
 
 
-def _find_parts(data: dict[str, StateData], G: np.ndarray, voxel: float, min_points: int,
-                cfg: ReconstructConfig, one_sided: float = 0.1):
-    """Stage 6 for one global alignment G (T_start_from_end (4, 4)): (G, moving parts, the end points
-    (m, 3) and normals (m, 3) mapped into the start world, moved start (n,) / end (m,) masks)."""
+@dataclass
+class Explanation:
+    """Stage 6's account of the two states under one global alignment G (T_start_from_end (4, 4)): the
+    moving parts, the end points Q (m, 3) and normals Qn (m, 3) mapped into the start world, the fraction
+    of all points moved but explained by no part, and the mean distance the start points travel in the
+    world between the captures (the base's own turn included)."""
+
+    G: np.ndarray
+    parts: list[moving_parts.MovingPart]
+    Q: np.ndarray
+    Qn: np.ndarray
+    unexplained: float
+    travel: float
+
+
+def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, voxel: float,
+                    min_points: int, cfg: ReconstructConfig, tie: float = 0.01) -> tuple[Explanation, int]:
+    """The simplest explanation over the global alignment and its alternatives (a symmetric body's other
+    turns), and how many were worked out: the fewest unexplained moved points (within `tie` of the best),
+    then the least travel (a box turned round with its flaps swapped explains the data as well as its
+    flaps opening, 100129). An alternative is skipped when the points no part can take (outside the
+    change pools) already travel further than an explanation found before, which left at most `tie`
+    unexplained: it cannot win (the cabinet's 180-degree turn at 64 x 512 px costs no second search)."""
+    S, E = data["start"].g, data["end"].g
+    done: list[Explanation] = []
+    for G in [al.T_start_from_end] + al.alternatives:
+        Q, Qn, moved_s, moved_e, pool_s, pool_e = _change(data, G, voxel)
+        floor = float(np.sum(np.linalg.norm(transform_points(np.linalg.inv(G), S.points[~pool_s])
+                                            - S.points[~pool_s], axis=1)) / S.n)
+        if any(e.unexplained <= tie and e.travel <= floor for e in done):
+            continue
+        hyps = []
+        if cfg.features and pool_s.any() and pool_e.any():
+            fm = part_motion.feature_motions(data["start"].images, _moved_pixels(data["start"], pool_s),
+                                             data["end"].images, _moved_pixels(data["end"], pool_e), G, voxel,
+                                             seed=cfg.seed)
+            hyps = [T for T, _ in fm]
+        parts = moving_parts.split_moving(S.points, S.normals, pool_s, Q, Qn, pool_e, voxel, min_points,
+                                          cfg.max_parts, cfg.seed, hypotheses=hyps)
+        done.append(Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e)))
+    return done[simplest(done, tie)], len(done)
+
+
+def explanation_cost(G: np.ndarray, parts: list[moving_parts.MovingPart], P: np.ndarray, moved_s: np.ndarray,
+                     moved_e: np.ndarray) -> tuple[float, float]:
+    """(unexplained, travel) of moving parts found under the global alignment G (4, 4): the fraction of
+    all points that moved (moved_s (n,), moved_e (m,)) but no part explains, and the mean distance the
+    start points P (n, 3) travel in the world between the captures."""
+    got_s, got_e = np.zeros(len(moved_s), bool), np.zeros(len(moved_e), bool)
+    T_world = np.repeat(np.linalg.inv(G)[None], len(P), axis=0)  # start world -> end world, per point
+    for p in parts:
+        got_s[p.idx_start] = True
+        got_e[p.idx_end] = True
+        T_world[p.idx_start] = np.linalg.inv(G) @ p.T
+    unexplained = (np.count_nonzero(moved_s & ~got_s) + np.count_nonzero(moved_e & ~got_e)) / (
+        len(moved_s) + len(moved_e))
+    X = np.einsum("nij,nj->ni", T_world[:, :3, :3], P) + T_world[:, :3, 3]
+    return unexplained, float(np.mean(np.linalg.norm(X - P, axis=1)))
+
+
+def simplest(explanations: list[Explanation], tie: float = 0.01) -> int:
+    """Index of the explanation with the least travel among those within `tie` of the fewest unexplained."""
+    best = min(e.unexplained for e in explanations)
+    return min((k for k, e in enumerate(explanations) if e.unexplained <= best + tie),
+               key=lambda k: explanations[k].travel)
+
+
+def _change(data: dict[str, StateData], G: np.ndarray, voxel: float, one_sided: float = 0.1):
+    """Change detection under the global alignment G: (Q, Qn, moved_s (n,), moved_e (m,), pool_s, pool_e),
+    the pools being the points the moving parts are sought among."""
     S, E = data["start"].g, data["end"].g
     Q = transform_points(G, E.points)
     Qn = E.normals @ G[:3, :3].T
     tau, margin = 2.0 * voxel, 3.0 * voxel
-    moved_s, hidden_s = moving_parts.change_masks(S.points, Q, data["end"].images, np.linalg.inv(G), tau, margin)
+    moved_s, hidden_s = moving_parts.change_masks(S.points, Q, data["end"].images, np.linalg.inv(G), tau,
+                                                  margin)
     moved_e, hidden_e = moving_parts.change_masks(Q, S.points, data["start"].images, np.eye(4), tau, margin)
     # one-sided evidence: a lid that closed leaves its open place empty (moved at the start) but lies where
     # no start camera could look (hidden at the end, 100015: 19,800 moved start points, 500 end ones); the
@@ -269,39 +337,7 @@ def _find_parts(data: dict[str, StateData], G: np.ndarray, voxel: float, min_poi
         pool_e = moved_e | hidden_e
     elif np.count_nonzero(moved_s) < one_sided * np.count_nonzero(moved_e):
         pool_s = moved_s | hidden_s
-    hyps = []
-    if cfg.features and pool_s.any() and pool_e.any():
-        fm = part_motion.feature_motions(data["start"].images, _moved_pixels(data["start"], pool_s),
-                                         data["end"].images, _moved_pixels(data["end"], pool_e), G, voxel,
-                                         seed=cfg.seed)
-        hyps = [T for T, _ in fm]
-    found = moving_parts.split_moving(S.points, S.normals, pool_s, Q, Qn, pool_e, voxel, min_points,
-                                      cfg.max_parts, cfg.seed, hypotheses=hyps)
-    return G, found, Q, Qn, moved_s, moved_e
-
-
-def _simplest(tries, P: np.ndarray, n_points: int, tie: float = 0.01) -> int:
-    """Index of the simplest of several (G, parts, Q, Qn, moved_s, moved_e) explanations of the states
-    (one per global alignment of a symmetric body): the fewest moved points that no part explains (within
-    `tie` of all n_points), then the least motion, the mean distance the start points P (n, 3) travel in
-    the world between the captures (the base's own turn included: a box turned round with its flaps
-    swapped explains the data as well as its flaps opening, 100129)."""
-    if len(tries) == 1:
-        return 0
-    unexplained, travel = [], []
-    for G, parts, _, _, moved_s, moved_e in tries:
-        got_s = np.zeros(len(moved_s), bool)
-        got_e = np.zeros(len(moved_e), bool)
-        T_world = np.repeat(np.linalg.inv(G)[None], len(P), axis=0)  # start world -> end world, per point
-        for p in parts:
-            got_s[p.idx_start] = True
-            got_e[p.idx_end] = True
-            T_world[p.idx_start] = np.linalg.inv(G) @ p.T
-        unexplained.append((np.count_nonzero(moved_s & ~got_s) + np.count_nonzero(moved_e & ~got_e)) / n_points)
-        moved = np.einsum("nij,nj->ni", T_world[:, :3, :3], P) + T_world[:, :3, 3]
-        travel.append(float(np.mean(np.linalg.norm(moved - P, axis=1))))
-    best = min(unexplained)
-    return min((k for k in range(len(tries)) if unexplained[k] <= best + tie), key=lambda k: travel[k])
+    return Q, Qn, moved_s, moved_e, pool_s, pool_e
 
 
 def part_label(model: joint_fit.JointModel, points: np.ndarray) -> str:

@@ -302,21 +302,27 @@ def test_global_alignment_offers_the_turns_of_a_symmetric_body():
 def test_simplest_explanation_prefers_the_unturned_body():
     # two explanations of the same data: the body still with its flap opening, or the body turned round
     # with the flap's motion making up for it; both explain every moved point, the first moves less
-    from iaao_twin.reconstruct import _simplest
+    from iaao_twin.reconstruct import Explanation, explanation_cost, simplest
 
     rng = np.random.default_rng(9)
     P, _ = _box_surface([-0.3, -0.2, 0.0], [0.3, 0.2, 0.3], 0.01, rng)
-    flap = np.arange(50)
+    flap = np.arange(len(P) // 4)
     moved = np.zeros(len(P), bool)
     moved[flap] = True
     T_open = joint_transform("revolute", [0, 0.2, 0.3], [1, 0, 0], np.deg2rad(60))
     turn = _rigid([0, 0, np.pi], [0, 0, 0])
-    still = (np.eye(4), [moving_parts.MovingPart(T_open, flap, flap, 100)], None, None, moved, moved)
-    turned = (turn, [moving_parts.MovingPart(turn @ T_open, flap, flap, 100)], None, None, moved, moved)
-    assert _simplest([turned, still], P, 2 * len(P)) == 1
-    # unless the unturned body leaves moved points unexplained
-    lost = (np.eye(4), [], None, None, moved, moved)
-    assert _simplest([turned, lost], P, len(flap)) == 0
+
+    def explain(G, parts):
+        return Explanation(G, parts, None, None, *explanation_cost(G, parts, P, moved, moved))
+
+    still = explain(np.eye(4), [moving_parts.MovingPart(T_open, flap, flap, 100)])
+    turned = explain(turn, [moving_parts.MovingPart(turn @ T_open, flap, flap, 100)])
+    assert still.unexplained == turned.unexplained == 0 and still.travel < turned.travel
+    assert simplest([turned, still]) == 1
+    # unless the unturned body leaves the moved points unexplained
+    lost = explain(np.eye(4), [])
+    assert lost.unexplained == pytest.approx(0.25, abs=0.01) and lost.travel == 0
+    assert simplest([turned, lost]) == 0
 
 
 def test_a_closed_lid_is_hidden_not_moved_and_still_found():
