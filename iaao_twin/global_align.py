@@ -214,12 +214,7 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     n_yaw = len(hyps) - 1
     feat_e, feat_s = fpfh_features(ce, cne, coarse), fpfh_features(cs, cns, coarse)
     for k in range(2):
-        T = fpfh_ransac(ce, cne, cs, cns, coarse, seed=seed + k, src_feat=feat_e, dst_feat=feat_s).copy()
-        if gravity:
-            # upright in both states: the ICP below only turns about z and would keep a coarse match's
-            # tilt (a noisy pot's 2.4 degree tilt explained 78 % of its points against 72 % for the truth)
-            T[:3, :3] = rot_z(np.arctan2(T[1, 0], T[0, 0]))[:3, :3]
-        hyps.append(T)
+        hyps.append(fpfh_ransac(ce, cne, cs, cns, coarse, seed=seed + k, src_feat=feat_e, dst_feat=feat_s))
 
     tree = cKDTree(pts_s)
     tree_sup = cKDTree(cs[sup_s])
