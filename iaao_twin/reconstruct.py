@@ -271,16 +271,18 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     """The simplest explanation over the global alignment and its alternatives (a symmetric body's other
     turns), and how many were worked out: the fewest unexplained moved points (within `tie` of the best),
     then the least travel (a box turned round with its flaps swapped explains the data as well as its
-    flaps opening, 100129). An alternative is skipped when the points no part can take (outside the
-    change pools) already travel further than an explanation found before, which left at most `tie`
-    unexplained: it cannot win (the cabinet's 180-degree turn at 64 x 512 px costs no second search)."""
+    flaps opening, 100129). An alternative is not worked out when the points no part can take (outside
+    the change pools) already travel further than the simplest explanation so far moves everything: the
+    Occam prior decides there without a search (the cabinet's 180-degree turn at 64 x 512 px cost 77 s;
+    its right explanation leaves 12 % of the points unexplained, interior seen in one state only, so the
+    data term alone could not rule the turn out)."""
     S, E = data["start"].g, data["end"].g
     done: list[Explanation] = []
     for G in [al.T_start_from_end] + al.alternatives:
         Q, Qn, moved_s, moved_e, pool_s, pool_e = _change(data, G, voxel)
         floor = float(np.sum(np.linalg.norm(transform_points(np.linalg.inv(G), S.points[~pool_s])
                                             - S.points[~pool_s], axis=1)) / S.n)
-        if any(e.unexplained <= tie and e.travel <= floor for e in done):
+        if done and done[simplest(done, tie)].travel <= floor:
             continue
         hyps = []
         if cfg.features and pool_s.any() and pool_e.any():
