@@ -22,6 +22,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from .joints import rotation_angle_deg
+
 
 @dataclass
 class AlignResult:
@@ -261,10 +263,10 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     gated = [(sc[1], T) for sc, T in scored if sc[0] >= best_sup - support_gate]
     top = max(a for a, _ in gated)
     near = [T for a, T in gated if a >= top - tie]
-    best = min(near, key=_angle)
+    best = min(near, key=rotation_angle_deg)
     alternatives: list[np.ndarray] = []
     for a, T in sorted(gated, key=lambda x: -x[0]):
-        distinct = all(_angle(T[:3, :3] @ U[:3, :3].T) > np.deg2rad(distinct_deg) for U in [best] + alternatives)
+        distinct = all(rotation_angle_deg(T[:3, :3] @ U[:3, :3].T) > distinct_deg for U in [best] + alternatives)
         if len(alternatives) < max_alternatives and a >= top - ambiguity and distinct:
             alternatives.append(T)
     # fine: many points, tightening tolerance (the robust kernel leaves moved parts out)
@@ -283,8 +285,3 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     supf = float(np.mean(ok[sup_full])) if gravity and sup_full.any() else float("nan")
     return AlignResult(T, float(ok.mean()), supf, float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else np.nan,
                        len(hyps), alternatives)
-
-
-def _angle(T: np.ndarray) -> float:
-    """Rotation angle (radians) of the (3, 3) or (4, 4) matrix T."""
-    return float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))

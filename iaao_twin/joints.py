@@ -108,6 +108,11 @@ def joint_transform(type_: str, origin: np.ndarray, direction: np.ndarray, delta
     return T
 
 
+def rotation_angle_deg(T: np.ndarray) -> float:
+    """Rotation angle (degrees) of the (3, 3) or (4, 4) matrix T."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
+
+
 def transform_points(T: np.ndarray, points: np.ndarray) -> np.ndarray:
     """Apply a (4, 4) transform to (n, 3) points."""
     P = np.asarray(points, dtype=float)

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from .global_align import fpfh_ransac, icp
-from .joints import transform_points
+from .joints import rotation_angle_deg, transform_points
 
 
 @dataclass
@@ -88,10 +88,6 @@ def candidate_inits(S: np.ndarray, E: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def rotation_angle_deg(T: np.ndarray) -> float:
-    return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1))))
-
-
 def matched_distance(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
                      k: int = 4) -> np.ndarray:
     """(n,) distance from each (n, 3) point to its nearest tree point within tau whose normal agrees
@@ -129,20 +125,13 @@ def inliers(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.nda
 
 
 def tukey_weight(d: np.ndarray, tau: float) -> float:
-    """Sum of the Tukey weights (1 - (d/tau)^2)^2 of the finite distances in d (inf = unmatched)."""
+    """Sum of the Tukey weights (1 - (d/tau)^2)^2 of the finite distances in d (inf = unmatched): how
+    well a motion fits, from match_distances. A count of inliers cannot tell a tight fit from a loose one:
+    under depth noise a motion halfway between two similar drawers' put more points within tau than either
+    drawer's own motion (storage: 29,800 vs 23,300 inliers), but its residuals spread over the whole
+    tolerance (Tukey sums 8,300 vs 10,700 on the start side)."""
     d = d[np.isfinite(d)]
     return float(np.sum((1 - (d / tau) ** 2) ** 2))
-
-
-def fit_weight(S: np.ndarray, S_n: np.ndarray, target: np.ndarray, target_n: np.ndarray, T: np.ndarray,
-               tau: float, tree: cKDTree | None = None, min_cos: float = 0.5) -> tuple[float, float]:
-    """How well T moves (n, 3) S onto (m, 3) target, both ways: sums of Tukey weights (1 - (d/tau)^2)^2
-    of the matched distances (as in `inliers`). A count of inliers cannot tell a tight fit from a loose
-    one: under depth noise a motion halfway between two similar drawers' put more points within tau than
-    either drawer's own motion (storage: 29,800 vs 23,300 inliers), but its residuals spread over the whole
-    tolerance (Tukey sums 8,300 vs 10,700 on the start side)."""
-    d_s, d_t = match_distances(S, S_n, target, target_n, T, tau, tree, min_cos)
-    return tukey_weight(d_s, tau), tukey_weight(d_t, tau)
 
 
 def best_motion(S: np.ndarray, S_n: np.ndarray, E: np.ndarray, E_n: np.ndarray, target: np.ndarray,

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .joints import Joint, transform_points
+from .joints import Joint, rotation_angle_deg, transform_points
 
 MAX_POINTS = 12000  # per panel: a 3D scatter of more points costs seconds and shows nothing more
 LOW_CONFIDENCE = 0.5
@@ -119,7 +119,7 @@ def _motion_text(G: np.ndarray) -> str:
     A = G[:3, :3]
     scale = float(np.cbrt(np.linalg.det(A)))
     R = A / scale
-    ang = float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1.0, 1.0))))
+    ang = rotation_angle_deg(R)
     dist = float(np.linalg.norm(G[:3, 3]))
     if ang < 0.05 and dist < 1e-4 and abs(scale - 1) < 1e-4:
         return ""

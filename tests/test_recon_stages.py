@@ -210,7 +210,7 @@ def test_global_alignment_of_a_bottom_hinged_door_lying_open(tmp_path):
     assert np.linalg.norm(r.T_start_from_end[:3, 3]) < 2 * voxel
 
 
-def test_fit_weight_prefers_a_tight_fit_to_a_loose_one_with_as_many_inliers():
+def test_tukey_weight_prefers_a_tight_fit_to_a_loose_one_with_as_many_inliers():
     # a loose motion can put as many points within tau as the true one (a compromise between two similar
     # drawers under depth noise); the Tukey-weighted fit tells them apart, a count does not
     rng = np.random.default_rng(3)
@@ -221,8 +221,8 @@ def test_fit_weight_prefers_a_tight_fit_to_a_loose_one_with_as_many_inliers():
     T_loose = _rigid([0, 0, 0.3], [0.1, 0.012, 0.0])  # 12 mm off in y: still within tau on most faces
     n_true = sum(map(len, part_motion.inliers(S, SN, E, EN, T_true, tau)))
     n_loose = sum(map(len, part_motion.inliers(S, SN, E, EN, T_loose, tau)))
-    w_true = sum(part_motion.fit_weight(S, SN, E, EN, T_true, tau))
-    w_loose = sum(part_motion.fit_weight(S, SN, E, EN, T_loose, tau))
+    w_true, w_loose = (sum(part_motion.tukey_weight(d, tau)
+                           for d in part_motion.match_distances(S, SN, E, EN, T, tau)) for T in (T_true, T_loose))
     assert n_loose > 0.9 * n_true
     assert w_true == pytest.approx(n_true, rel=1e-6)  # exact fit: every weight is 1
     assert w_loose < 0.75 * w_true
