@@ -11,7 +11,8 @@ scored first by how well it lands the end's support slab on the start's: the hyp
 gravity prior the score is the fraction of points explained (the largest rigid group is the base).
 Both states stand on the same ground: a fit that lifts the object off it (vertical walls leave the
 height free, and a lid pulls it up) is refitted at the ground's height. A symmetric body explains
-several turns about as well; those are returned as alternatives, for the moving parts to decide.
+several turns about as well, and a body symmetric by a turn (a five-legged chair base) carries its moving
+part along with that turn; those turns are returned as alternatives, for the moving parts to decide.
 """
 
 from __future__ import annotations
@@ -30,8 +31,9 @@ class AlignResult:
     """T_start_from_end (4, 4): end-state world -> start-state world. Fractions are of points within
     2 voxels after alignment; support_fraction is that of the support slab (nan without gravity).
     alternatives: (4, 4) T_start_from_end of other, clearly different rotations that explain almost as
-    many points (within `ambiguity` of the best, at most `max_alternatives`, fitted like the chosen one):
-    a symmetric body leaves them open, and only the moving parts they imply can tell them apart
+    many points (within `ambiguity` of the best, at most `max_alternatives`, fitted like the chosen one),
+    and the least turn that lands the support when it explains at least `least_turn_share` of the best's
+    points: a symmetric body leaves them open, and only the moving parts they imply can tell them apart
     (reconstruct tries them)."""
 
     T_start_from_end: np.ndarray
@@ -173,14 +175,16 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
                  voxel: float, gravity: bool = True, seed: int = 0, max_points: int = 3000,
                  max_tilt_deg: float = 10.0, tie: float = 0.01,
                  support_gate: float = 0.1, ground_tol: float = 2.5, ground_gate: float = 0.1,
-                 ambiguity: float = 0.05, distinct_deg: float = 10.0, max_alternatives: int = 3) -> AlignResult:
+                 ambiguity: float = 0.05, distinct_deg: float = 10.0, max_alternatives: int = 3,
+                 least_turn_share: float = 0.5) -> AlignResult:
     """Find T_start_from_end locked on the base (see the module docstring).
 
     pts_s, nrm_s : (n, 3) start-state points and normals; pts_e, nrm_e : (m, 3) end-state ones.
     voxel : the fusion voxel size (metres); tolerances are multiples of it.
     ground_tol : voxels a fit may lift the object off the ground (the ground estimate is within 1.3);
     ground_gate : ground heights differing by more than this fraction of the height are not trusted.
-    ambiguity, distinct_deg, max_alternatives : which other turns are returned as alternatives.
+    ambiguity, distinct_deg, max_alternatives : which other turns are returned as alternatives;
+    least_turn_share : the least turn landing the support is one too when it explains this share of the best.
     """
     rng = np.random.default_rng(seed)
 
@@ -265,10 +269,20 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     near = [T for a, T in gated if a >= top - tie]
     best = min(near, key=rotation_angle_deg)
     alternatives: list[np.ndarray] = []
+
+    def distinct(T):
+        return all(rotation_angle_deg(T[:3, :3] @ U[:3, :3].T) > distinct_deg for U in [best] + alternatives)
+
     for a, T in sorted(gated, key=lambda x: -x[0]):
-        distinct = all(rotation_angle_deg(T[:3, :3] @ U[:3, :3].T) > distinct_deg for U in [best] + alternatives)
-        if len(alternatives) < max_alternatives and a >= top - ambiguity and distinct:
+        if len(alternatives) < max_alternatives and a >= top - ambiguity and distinct(T):
             alternatives.append(T)
+    # the least turn that lands the support is offered even when it explains clearly fewer points: a body
+    # with rotational symmetry (179's five-legged chair base, 72 degrees) turned by one period explains its
+    # large moving part (the seat) as well, and depth noise can cost the true turn more than `ambiguity`
+    # (100015's pot: 0.71 vs 0.78 for 180 degrees); the moving parts under each turn decide
+    a_least, T_least = min(gated, key=lambda x: rotation_angle_deg(x[1]))
+    if a_least >= least_turn_share * top and distinct(T_least):
+        alternatives.append(T_least)
     # fine: many points, tightening tolerance (the robust kernel leaves moved parts out)
     step = max(1, len(pts_e) // (4 * max_points))
 

@@ -271,17 +271,23 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     """The simplest explanation over the global alignment and its alternatives (a symmetric body's other
     turns), and how many were worked out: the fewest unexplained moved points (within `tie` of the best),
     then the least travel (a box turned round with its flaps swapped explains the data as well as its
-    flaps opening, 100129). An alternative is not worked out when the points no part can take (outside
-    the change pools) already travel further than the simplest explanation so far moves everything: the
-    Occam prior decides there without a search (the cabinet's 180-degree turn at 64 x 512 px cost 77 s;
-    its right explanation leaves 12 % of the points unexplained, interior seen in one state only, so the
-    data term alone could not rule the turn out)."""
+    flaps opening, 100129). Turns are worked out from the least travel of the points no part can take
+    (outside the change pools) up, and one is not worked out when that travel already exceeds the
+    simplest explanation's so far: the Occam prior decides there without a search (the cabinet's
+    180-degree turn at 64 x 512 px cost 77 s; its right explanation leaves 12 % of the points unexplained,
+    interior seen in one state only, so the data term alone could not rule the turn out)."""
     S, E = data["start"].g, data["end"].g
-    done: list[Explanation] = []
+    turns = []
     for G in [al.T_start_from_end] + al.alternatives:
-        Q, Qn, moved_s, moved_e, pool_s, pool_e = _change(data, G, voxel)
+        change = _change(data, G, voxel)
+        pool_s = change[4]
         floor = float(np.sum(np.linalg.norm(transform_points(np.linalg.inv(G), S.points[~pool_s])
                                             - S.points[~pool_s], axis=1)) / S.n)
+        turns.append((floor, G, change))
+    done: list[Explanation] = []
+    # the least-moving turns first: their explanations rule the others out soonest (179's chair: the
+    # unturned base, then its 72-degree turn would have cost 100 s)
+    for floor, G, (Q, Qn, moved_s, moved_e, pool_s, pool_e) in sorted(turns, key=lambda x: x[0]):
         if done and done[simplest(done, tie)].travel <= floor:
             continue
         hyps = []

@@ -299,6 +299,26 @@ def test_global_alignment_offers_the_turns_of_a_symmetric_body():
     assert turns and abs(turns[-1] - 180) < 1.0
 
 
+def test_global_alignment_offers_the_least_turn_of_a_five_legged_base():
+    # a chair: five legs look the same turned by 72 degrees, and the seat turned by 85 and rose (179); the
+    # 72-degree turn explains legs and much of the seat, the unturned base the legs only, yet it is the truth
+    rng = np.random.default_rng(10)
+    legs = [_box_surface([0.0, -0.02, 0.0], [0.35, 0.02, 0.04], 0.008, rng) for _ in range(5)]
+    L = np.concatenate([transform_points(_rigid([0, 0, 2 * np.pi * k / 5], [0, 0, 0]), p)
+                        for k, (p, _) in enumerate(legs)])
+    LN = np.concatenate([n @ _rigid([0, 0, 2 * np.pi * k / 5], [0, 0, 0])[:3, :3].T
+                         for k, (_, n) in enumerate(legs)])
+    S, SN = _box_surface([-0.25, -0.3, 0.3], [0.3, 0.25, 0.36], 0.008, rng)  # the seat, off-centre
+    B, BN = _box_surface([-0.25, 0.2, 0.36], [0.3, 0.25, 0.8], 0.008, rng)  # its back
+    seat_p, seat_n = np.r_[S, B], np.r_[SN, BN]
+    turn = _rigid([0, 0, np.deg2rad(85)], [0, 0, 0.03])
+    start_p, start_n = np.r_[L, seat_p], np.r_[LN, seat_n]
+    end_p, end_n = np.r_[L, transform_points(turn, seat_p)], np.r_[LN, seat_n @ turn[:3, :3].T]
+    r = global_align.align_states(start_p, start_n, end_p, end_n, voxel=0.008)
+    assert abs(part_motion.rotation_angle_deg(r.T_start_from_end) - 72) < 2.0
+    assert min(part_motion.rotation_angle_deg(T) for T in r.alternatives) < 1.0
+
+
 def test_simplest_explanation_prefers_the_unturned_body():
     # two explanations of the same data: the body still with its flap opening, or the body turned round
     # with the flap's motion making up for it; both explain every moved point, the first moves less
