@@ -263,8 +263,11 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     # the support decides which rigid group is the base (a lid larger than the body cannot win), then the
     # points explained decide among the hypotheses that land the support (a near-square body turned by 90
     # degrees lands its support slab about as well as the right alignment)
+    # (when the two ground heights disagree, the lowest slabs are not the base's in both states: 103100's
+    # stapler lies on its arm in one; no turn lands one slab on the other, and the support tells nothing)
     best_sup = max(sc[0] for sc, _ in scored)
-    gated = [(sc[1], T) for sc, T in scored if sc[0] >= best_sup - support_gate]
+    gate = best_sup - support_gate if use_ground else 0.0
+    gated = [(sc[1], T) for sc, T in scored if sc[0] >= gate]
     top = max(a for a, _ in gated)
     near = [T for a, T in gated if a >= top - tie]
     best = min(near, key=rotation_angle_deg)

@@ -4,7 +4,10 @@ composite that no single joint explains, while its motion relative to the first 
 
 Part k becomes a child of part j when (a) they touch in the start state, (b) the joint fitted to
 M_j^-1 M_k (k's motion relative to j) leaves a much smaller model residual than the one fitted to M_k,
-and (c) j is not itself (transitively) a child of k.
+or, when both are clean hinges (two hinges with parallel axes compose into one), the hinge relative to j
+passes through where k touches j while the hinge relative to the base misses where k touches the base (a
+hinge lies where its two parts meet: 103100's stapler body rests on the base plate, but turns about its
+pin on the arm), and (c) j is not itself (transitively) a child of k.
 """
 
 from __future__ import annotations
@@ -22,6 +25,19 @@ def _touch(a: np.ndarray, b: np.ndarray, dist: float) -> bool:
     return bool(np.isfinite(d).any())
 
 
+def hinge_gap(T: np.ndarray, points: np.ndarray, other: np.ndarray, touch: float) -> float:
+    """Metres between the hinge axis of motion T of (n, 3) points and the nearest of those points within
+    `touch` of the (m, 3) other part's; inf when T is no hinge or the parts do not touch."""
+    m = fit_joint(T, points)
+    if m is None or m.type != "revolute" or len(other) == 0:
+        return float("inf")
+    d, _ = cKDTree(other).query(points, distance_upper_bound=touch)
+    c = points[np.isfinite(d)] - m.origin
+    if len(c) == 0:
+        return float("inf")
+    return float(np.min(np.linalg.norm(c - np.outer(c @ m.direction, m.direction), axis=1)))
+
+
 def model_residual(T: np.ndarray, points: np.ndarray) -> float:
     """Residual (metres) of the best single joint for motion T of (n, 3) points; 0 for no motion."""
     m = fit_joint(T, points)
@@ -29,11 +45,13 @@ def model_residual(T: np.ndarray, points: np.ndarray) -> float:
 
 
 def build_tree(points: np.ndarray, labels: np.ndarray, motions: list[np.ndarray], voxel: float,
-               gain: float = 4.0) -> list[int]:
+               gain: float = 4.0, near: float = 3.0, far: float = 10.0) -> list[int]:
     """Parent index per part (labels 0..K, 0 = base with parent -1).
 
     points (n, 3) start-state points, labels (n,) part per point, motions[k] (4, 4) start -> end of part k
-    in the start world (motions[0] = identity).
+    in the start world (motions[0] = identity). near, far : voxels between a hinge axis and the contact
+    of its two parts for "through" and "missing" it (the stapler's arm: 4 from the base; its body: 48
+    from the base, 0.6 from the arm).
     """
     K = len(motions)
     parents = [-1] + [0] * (K - 1)
@@ -42,16 +60,20 @@ def build_tree(points: np.ndarray, labels: np.ndarray, motions: list[np.ndarray]
     for k in range(1, K):
         r_base = model_residual(motions[k], pts[k])
         on_base = _touch(pts[k], pts[0], 3 * voxel)
+        off_hinge = on_base and hinge_gap(motions[k], pts[k], pts[0], 3 * voxel) > far * voxel
         best, best_r = 0, r_base
         for j in range(1, K):
             if j == k or not _touch(pts[k], pts[j], 3 * voxel) or _is_ancestor(parents, k, j):
                 continue
-            r = model_residual(np.linalg.inv(motions[j]) @ motions[k], pts[k])
+            rel = np.linalg.inv(motions[j]) @ motions[k]
+            r = model_residual(rel, pts[k])
             # touching the base and moving cleanly relative to it: stay on the base; otherwise a part it
             # touches wins when the motion relative to it is a cleaner joint (two hinges with parallel
             # axes compose into one clean hinge, so contact decides there)
             cleaner = r * gain < best_r and r_base > floor
-            if cleaner or (not on_base and r <= best_r + floor and best == 0):
+            hinged_here = (off_hinge and best == 0 and r <= r_base + floor
+                           and hinge_gap(rel, pts[k], pts[j], 3 * voxel) <= near * voxel)
+            if cleaner or hinged_here or (not on_base and r <= best_r + floor and best == 0):
                 best, best_r = j, r
         parents[k] = best
     return parents

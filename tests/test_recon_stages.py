@@ -189,6 +189,25 @@ def test_kinematic_tree_finds_a_nested_joint():
     assert parents == [-1, 0, 1]
 
 
+def test_kinematic_tree_hangs_a_part_on_the_hinge_it_turns_about_not_on_the_base_it_touches():
+    # 103100's stapler: the body rests on the base plate but turns about its pin on the arm; the two
+    # hinges are parallel, so both motions are clean hinges, and only the hinge's place tells them apart
+    rng = np.random.default_rng(11)
+    base, _ = _box_surface([0, 0, 0], [0.6, 0.05, 0.05], 0.01, rng)
+    hinge, _ = _box_surface([0, 0, 0.05], [0.03, 0.05, 0.1], 0.01, rng)
+    arm1, _ = _box_surface([0, 0, 0.1], [0.4, 0.05, 0.12], 0.01, rng)
+    arm2, _ = _box_surface([0.38, 0, 0.05], [0.6, 0.05, 0.1], 0.01, rng)  # under arm1's tip, on the base
+    base = np.r_[base, hinge]
+    M1 = joint_transform("revolute", [0, 0, 0.11], [0, 1, 0], np.deg2rad(-30))
+    J2 = joint_transform("revolute", [0.39, 0, 0.1], [0, 1, 0], np.deg2rad(-50))
+    pts = np.r_[base, arm1, arm2]
+    labels = np.r_[np.zeros(len(base), int), np.ones(len(arm1), int), np.full(len(arm2), 2)]
+    motions = [np.eye(4), M1, M1 @ J2]
+    assert kinematic_tree.hinge_gap(motions[2], arm2, base, 0.03) > 0.1
+    assert kinematic_tree.hinge_gap(J2, arm2, arm1, 0.03) < 0.03
+    assert kinematic_tree.build_tree(pts, labels, motions, voxel=0.01) == [-1, 0, 1]
+
+
 def test_global_alignment_of_a_bottom_hinged_door_lying_open(tmp_path):
     # the oven's open door lies near the ground and sits in the end state's support slab: fitting that
     # slab alone dragged the base 3-4 cm off, and the front/back-symmetric body then aligned turned by
@@ -283,6 +302,20 @@ def test_global_alignment_keeps_a_pot_on_the_ground_when_its_lid_lifts():
     r = global_align.align_states(start_p, start_n, end_p, end_n, voxel=0.008)
     assert part_motion.rotation_angle_deg(r.T_start_from_end) < 0.5
     assert abs(r.T_start_from_end[2, 3]) < 0.008
+
+
+def test_global_alignment_ignores_the_support_when_the_states_stand_on_different_parts():
+    # 103100's stapler: at the end its arm hangs below the base plate, so the lowest slab is the arm's
+    # there and the base's at the start; landing one on the other is no evidence, the points explained are
+    rng = np.random.default_rng(12)
+    B, BN = _box_surface([-0.3, -0.12, 0.0], [0.3, 0.12, 0.04], 0.008, rng)
+    A, AN = _box_surface([-0.3, -0.05, 0.06], [0.3, 0.05, 0.1], 0.008, rng)
+    drop = joint_transform("revolute", [0.3, 0, 0.08], [0, 1, 0], np.deg2rad(-60))
+    start_p, start_n = np.r_[B, A], np.r_[BN, AN]
+    end_p, end_n = np.r_[B, transform_points(drop, A)], np.r_[BN, AN @ drop[:3, :3].T]
+    r = global_align.align_states(start_p, start_n, end_p, end_n, voxel=0.008)
+    assert part_motion.rotation_angle_deg(r.T_start_from_end) < 0.5
+    assert np.linalg.norm(r.T_start_from_end[:3, 3]) < 0.008
 
 
 def test_global_alignment_offers_the_turns_of_a_symmetric_body():
