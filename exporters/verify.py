@@ -14,6 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from iaao_twin import __version__
 from iaao_twin.errors import UserError
+from iaao_twin.evaluate import match_joints
 from iaao_twin.fsutil import read_json, write_json
 from iaao_twin.joints import Joint
 from iaao_twin.twin_format import load_twin
@@ -158,7 +159,8 @@ def urdf_motions(capture_dir: Path, gt_joints: list[Joint]) -> dict[str, np.ndar
 
 
 def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, extent: float) -> dict:
-    """Match twin joints to moving GT joints (same type, closest axis) and compare each child part's
+    """Match twin joints to moving GT joints (same type, least summed axis, pivot and motion errors, as
+    `iaao-twin evaluate` does) and compare each child part's
     start -> end motion in the exported model with the GT motion, at the part's centroid. The GT motion
     comes from the asset URDF articulated to the captured values when the asset is at hand (its frame is
     the capture's start-state world), else from gt.json."""
@@ -172,20 +174,16 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
                     if g.name in from_urdf}
     from_urdf = {k: v for k, v in from_urdf.items() if urdf_vs_json[k] < 1e-6}
     d0, d1 = mujoco_state(m, "start"), mujoco_state(m, "end")
-    pairs = []
-    for j in twin.joints:
-        for g in gt_joints:
-            if g.type == j.type:
-                pairs.append((_axis_angle_deg(j.direction, g.direction), j.name, g.name))
+    # the pairing `iaao-twin evaluate` uses (axis, pivot and motion together): by axis alone, 45940's two
+    # doors with parallel hinges were paired with each other's GT joint and failed by their 17-degree
+    # difference
+    pairs, _, _ = match_joints(twin.joints, gt_joints)
     used_t, used_g, rows = set(), set(), []
-    by_name = {j.name: j for j in twin.joints}
-    gt_by_name = {g.name: g for g in gt_joints}
-    for _, tj, gj in sorted(pairs):
-        if tj in used_t or gj in used_g:
-            continue
+    for p, q in pairs:
+        j, g = twin.joints[p], gt_joints[q]
+        tj, gj = j.name, g.name
         used_t.add(tj)
         used_g.add(gj)
-        j, g = by_name[tj], gt_by_name[gj]
         link = meta["parts"][j.child]
         M_model = body_pose(m, d1, link) @ np.linalg.inv(body_pose(m, d0, link))
         M_gt = from_urdf.get(g.name, g.motion())

@@ -128,3 +128,32 @@ def test_verify_cli_without_capture(tmp_path, capsys):
     assert "PASS" in out
     r = json.loads((twin / "verify.json").read_text())
     assert set(r["checks"]) == {"load", "kinematics", "sweep"}
+
+
+def test_ground_truth_pairs_parallel_hinges_by_their_motion(tmp_path):
+    # the fridge's two doors hinge about parallel axes (40 and 70 degrees): paired by axis alone, a twin
+    # whose joints are listed in the other order had each door checked against the other's motion (45940
+    # failed verify by its doors' 17-degree difference while `evaluate` measured them at 0.01 degrees)
+    import os
+
+    os.environ.setdefault("VK_ICD_FILENAMES", "/usr/share/vulkan/icd.d/lvp_icd.json")
+    from sim_capture.capture import CaptureConfig, capture
+
+    cap = tmp_path / "fridge"
+    capture(CaptureConfig(source="fridge", output=cap, views=4, resolution=64, contact_sheet=False,
+                          progress=False))
+    twin = tmp_path / "twin"
+    write_gt_twin(cap, twin)
+    data = json.loads((twin / "twin.json").read_text())
+    assert [j["type"] for j in data["joints"]] == ["revolute", "revolute"]
+    a, b = data["joints"]
+    for key in ("id", "name"):
+        if key in a:
+            a[key], b[key] = b[key], a[key]
+    (twin / "twin.json").write_text(json.dumps(data))
+    export_twin(ExportConfig(twin=twin, **CHEAP))
+    r = verify(VerifyConfig(twin=twin, capture=cap, progress=False))
+    rows = r["ground_truth"]["joints"]
+    assert sorted((row["joint"], row["gt_joint"]) for row in rows) == [("joint_0", "joint_1"),
+                                                                       ("joint_1", "joint_0")]
+    assert all(row["rotation_error_deg"] < 1e-3 for row in rows) and r["ground_truth"]["pass"]
