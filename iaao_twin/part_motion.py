@@ -44,10 +44,16 @@ def obb_frame(points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def rotation_about(axis: np.ndarray, pivot: np.ndarray, angle: float) -> np.ndarray:
     """(4, 4) rotation by `angle` rad about the line through `pivot` along unit `axis`."""
-    T = np.eye(4)
-    R = Rotation.from_rotvec(axis * angle).as_matrix()
-    T[:3, :3] = R
-    T[:3, 3] = pivot - R @ pivot
+    return rotations_about(axis, pivot, np.array([angle]))[0]
+
+
+def rotations_about(axis: np.ndarray, pivot: np.ndarray, angles: np.ndarray) -> np.ndarray:
+    """(k, 4, 4) rotations by each of `angles` (k,) rad about the line through `pivot` along unit `axis`
+    (one batched call: one call per angle cost 135 s of 179's sweeps)."""
+    R = Rotation.from_rotvec(np.asarray(angles, float)[:, None] * axis[None]).as_matrix()
+    T = np.tile(np.eye(4), (len(R), 1, 1))
+    T[:, :3, :3] = R
+    T[:, :3, 3] = pivot - R @ pivot
     return T
 
 
@@ -351,7 +357,7 @@ def sweep_hypotheses(S: np.ndarray, size: float, angle_step_deg: float = 3.0, sl
         for sj in (-1, 1):
             for sk in (-1, 1):
                 pivot = centre + axes[:, j] * sj * half[j] + axes[:, k] * sk * half[k]
-                out += [rotation_about(a, pivot, ang) for ang in angles]
+                out += list(rotations_about(a, pivot, angles))
     dists = np.arange(slide_step, 0.8 * size, slide_step) if np.isfinite(slide_step) else []
     for a in axes.T:
         for s in (-1, 1):
