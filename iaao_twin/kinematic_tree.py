@@ -60,16 +60,18 @@ def build_tree(points: np.ndarray, labels: np.ndarray, motions: list[np.ndarray]
     for k in range(1, K):
         r_base = model_residual(motions[k], pts[k])
         on_base = _touch(pts[k], pts[0], 3 * voxel)
-        off_hinge = on_base and hinge_gap(motions[k], pts[k], pts[0], 3 * voxel) > far * voxel
+        touching = [j for j in range(1, K)
+                    if j != k and _touch(pts[k], pts[j], 3 * voxel) and not _is_ancestor(parents, k, j)]
+        off_hinge = (bool(touching) and on_base
+                     and hinge_gap(motions[k], pts[k], pts[0], 3 * voxel) > far * voxel)
         best, best_r = 0, r_base
-        for j in range(1, K):
-            if j == k or not _touch(pts[k], pts[j], 3 * voxel) or _is_ancestor(parents, k, j):
-                continue
+        for j in touching:
             rel = np.linalg.inv(motions[j]) @ motions[k]
             r = model_residual(rel, pts[k])
             # touching the base and moving cleanly relative to it: stay on the base; otherwise a part it
-            # touches wins when the motion relative to it is a cleaner joint (two hinges with parallel
-            # axes compose into one clean hinge, so contact decides there)
+            # touches wins when the motion relative to it is a cleaner joint, or (two hinges with parallel
+            # axes compose into one clean hinge) when its hinge lies where they touch and the hinge
+            # relative to the base does not
             cleaner = r * gain < best_r and r_base > floor
             hinged_here = (off_hinge and best == 0 and r <= r_base + floor
                            and hinge_gap(rel, pts[k], pts[j], 3 * voxel) <= near * voxel)
