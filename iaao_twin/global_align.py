@@ -176,7 +176,7 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
                  max_tilt_deg: float = 10.0, tie: float = 0.01,
                  support_gate: float = 0.1, ground_tol: float = 2.5, ground_gate: float = 0.1,
                  ambiguity: float = 0.05, distinct_deg: float = 10.0, max_alternatives: int = 3,
-                 least_turn_share: float = 0.5) -> AlignResult:
+                 least_turn_share: float = 0.5, least_turn_support: float = 0.5) -> AlignResult:
     """Find T_start_from_end locked on the base (see the module docstring).
 
     pts_s, nrm_s : (n, 3) start-state points and normals; pts_e, nrm_e : (m, 3) end-state ones.
@@ -184,7 +184,8 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     ground_tol : voxels a fit may lift the object off the ground (the ground estimate is within 1.3);
     ground_gate : ground heights differing by more than this fraction of the height are not trusted.
     ambiguity, distinct_deg, max_alternatives : which other turns are returned as alternatives;
-    least_turn_share : the least turn landing the support is one too when it explains this share of the best.
+    least_turn_share, least_turn_support : the least turn that lands at least least_turn_support of the best
+    support is one too when it explains least_turn_share of the best's points.
     """
     rng = np.random.default_rng(seed)
 
@@ -283,7 +284,10 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     # with rotational symmetry (179's five-legged chair base, 72 degrees) turned by one period explains its
     # large moving part (the seat) as well, and depth noise can cost the true turn more than `ambiguity`
     # (100015's pot: 0.71 vs 0.78 for 180 degrees); the moving parts under each turn decide
-    a_least, T_least = min(gated, key=lambda x: rotation_angle_deg(x[1]))
+    # (among the turns landing at least half as much support as the best: under depth noise 100129's
+    # unturned box landed its support slab on 0.42 against 0.55 for a 90-degree turn, outside support_gate)
+    loose = [(sc[1], T) for sc, T in scored if sc[0] >= least_turn_support * best_sup] if use_ground else gated
+    a_least, T_least = min(loose, key=lambda x: rotation_angle_deg(x[1]))
     if a_least >= least_turn_share * top and distinct(T_least):
         alternatives.append(T_least)
     # fine: many points, tightening tolerance (the robust kernel leaves moved parts out)
