@@ -177,13 +177,11 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
     # the pairing `iaao-twin evaluate` uses (axis, pivot and motion together): by axis alone, 45940's two
     # doors with parallel hinges were paired with each other's GT joint and failed by their 17-degree
     # difference
-    pairs, _, _ = match_joints(twin.joints, gt_joints)
-    used_t, used_g, rows = set(), set(), []
+    pairs, missing, extra = match_joints(twin.joints, gt_joints)
+    rows = []
     for p, q in pairs:
         j, g = twin.joints[p], gt_joints[q]
         tj, gj = j.name, g.name
-        used_t.add(tj)
-        used_g.add(gj)
         link = meta["parts"][j.child]
         M_model = body_pose(m, d1, link) @ np.linalg.inv(body_pose(m, d0, link))
         M_gt = from_urdf.get(g.name, g.motion())
@@ -197,11 +195,10 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
                      "axis_angle_deg": _axis_angle_deg(j.direction, g.direction),
                      "rotation_error_deg": rot, "centroid_error": trans,
                      "pass": bool(rot <= GT_ROTATION_TOL_DEG and trans <= GT_TRANSLATION_TOL_REL * extent)})
-    missing = [g.name for g in gt_joints if g.name not in used_g]
-    extra = [j.name for j in twin.joints if j.name not in used_t]
     return {"rotation_tolerance_deg": GT_ROTATION_TOL_DEG,
             "centroid_tolerance": GT_TRANSLATION_TOL_REL * extent, "joints": rows,
-            "missing_gt_joints": missing, "extra_twin_joints": extra,
+            "missing_gt_joints": [gt_joints[q].name for q in missing],
+            "extra_twin_joints": [twin.joints[p].name for p in extra],
             "pass": bool(rows) and all(r["pass"] for r in rows) and not missing and not extra}
 
 

@@ -33,8 +33,8 @@ class AlignResult:
     2 voxels after alignment; support_fraction is that of the support slab (nan without gravity).
     alternatives: (4, 4) T_start_from_end of other, clearly different rotations that explain almost as
     many points (within `ambiguity` of the best, at most `max_alternatives`, fitted like the chosen one),
-    and the least turn that lands the support when it explains at least `least_turn_share` of the best's
-    points: a symmetric body leaves them open, and only the moving parts they imply can tell them apart
+    and the least turn that lands at least `least_turn_support` of the best support when it explains at
+    least `least_turn_share` of the best's points: a symmetric body leaves them open, and only the moving parts they imply can tell them apart
     (reconstruct tries them)."""
 
     T_start_from_end: np.ndarray

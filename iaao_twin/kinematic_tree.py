@@ -18,20 +18,21 @@ from scipy.spatial import cKDTree
 from .joint_fit import fit_joint
 
 
-def _touch(a: np.ndarray, b: np.ndarray, dist: float) -> bool:
-    if len(a) == 0 or len(b) == 0:
+def _touch(a: np.ndarray, b: cKDTree | None, dist: float) -> bool:
+    """Whether any of the (n, 3) points a lies within dist of the other part's points (its KD-tree b)."""
+    if len(a) == 0 or b is None:
         return False
-    d, _ = cKDTree(b).query(a, distance_upper_bound=dist)
+    d, _ = b.query(a, distance_upper_bound=dist)
     return bool(np.isfinite(d).any())
 
 
-def hinge_gap(T: np.ndarray, points: np.ndarray, other: np.ndarray, touch: float) -> float:
+def hinge_gap(T: np.ndarray, points: np.ndarray, other: cKDTree | None, touch: float) -> float:
     """Metres between the hinge axis of motion T of (n, 3) points and the nearest of those points within
-    `touch` of the (m, 3) other part's; inf when T is no hinge or the parts do not touch."""
+    `touch` of the other part's points (their KD-tree); inf when T is no hinge or the parts do not touch."""
     m = fit_joint(T, points)
-    if m is None or m.type != "revolute" or len(other) == 0:
+    if m is None or m.type != "revolute" or other is None:
         return float("inf")
-    d, _ = cKDTree(other).query(points, distance_upper_bound=touch)
+    d, _ = other.query(points, distance_upper_bound=touch)
     c = points[np.isfinite(d)] - m.origin
     if len(c) == 0:
         return float("inf")
@@ -56,14 +57,15 @@ def build_tree(points: np.ndarray, labels: np.ndarray, motions: list[np.ndarray]
     K = len(motions)
     parents = [-1] + [0] * (K - 1)
     pts = [points[labels == k] for k in range(K)]
+    trees = [cKDTree(p) if len(p) else None for p in pts]  # each part's, built once
     floor = 0.5 * voxel  # residuals below this are noise: no reason to leave the base
     for k in range(1, K):
         r_base = model_residual(motions[k], pts[k])
-        on_base = _touch(pts[k], pts[0], 3 * voxel)
+        on_base = _touch(pts[k], trees[0], 3 * voxel)
         touching = [j for j in range(1, K)
-                    if j != k and _touch(pts[k], pts[j], 3 * voxel) and not _is_ancestor(parents, k, j)]
+                    if j != k and _touch(pts[k], trees[j], 3 * voxel) and not _is_ancestor(parents, k, j)]
         off_hinge = (bool(touching) and on_base
-                     and hinge_gap(motions[k], pts[k], pts[0], 3 * voxel) > far * voxel)
+                     and hinge_gap(motions[k], pts[k], trees[0], 3 * voxel) > far * voxel)
         best, best_r = 0, r_base
         for j in touching:
             rel = np.linalg.inv(motions[j]) @ motions[k]
@@ -74,7 +76,7 @@ def build_tree(points: np.ndarray, labels: np.ndarray, motions: list[np.ndarray]
             # relative to the base does not
             cleaner = r * gain < best_r and r_base > floor
             hinged_here = (off_hinge and best == 0 and r <= r_base + floor
-                           and hinge_gap(rel, pts[k], pts[j], 3 * voxel) <= near * voxel)
+                           and hinge_gap(rel, pts[k], trees[j], 3 * voxel) <= near * voxel)
             if cleaner or hinged_here or (not on_base and r <= best_r + floor and best == 0):
                 best, best_r = j, r
         parents[k] = best

@@ -55,21 +55,16 @@ def visibility_votes(points: np.ndarray, obs: StateImages, margin: float) -> tup
     return free, occ
 
 
-def moved_mask(points: np.ndarray, other_points: np.ndarray, other_obs: StateImages, T_other_from_this: np.ndarray,
-               tau: float, margin: float, min_free: int = 2) -> np.ndarray:
-    """(n,) bool: points of one state whose place is empty in the other state.
+def change_masks(points: np.ndarray, other_points: np.ndarray, other_obs: StateImages,
+                 T_other_from_this: np.ndarray, tau: float, margin: float, min_free: int = 2
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(moved (n,), hidden (n,)) bool: points of one state whose place is empty in the other state, and
+    points with no point of the other state near them whose place no view of the other state saw (a lid
+    that closed lies under where it was open).
 
     points : (n, 3) in this state's world. other_points : (m, 3) the other state's points in THIS world
     frame. T_other_from_this : (4, 4) maps this world into the other state's world (for its cameras).
     """
-    return change_masks(points, other_points, other_obs, T_other_from_this, tau, margin, min_free)[0]
-
-
-def change_masks(points: np.ndarray, other_points: np.ndarray, other_obs: StateImages,
-                 T_other_from_this: np.ndarray, tau: float, margin: float, min_free: int = 2
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(moved (n,), hidden (n,)) bool: as moved_mask; hidden: no point of the other state near it and no
-    view of the other state saw its place (a lid that closed lies under where it was open)."""
     d, _ = cKDTree(other_points).query(points, distance_upper_bound=tau, workers=-1)
     cand = np.flatnonzero(~np.isfinite(d))
     moved = np.zeros(len(points), dtype=bool)
@@ -116,7 +111,7 @@ def split_moving(ps: np.ndarray, ns: np.ndarray, moved_s: np.ndarray, qe: np.nda
     """Sequentially fit rigid motions to the moved points (see the module docstring).
 
     ps, ns : (n, 3) start points/normals; qe, ne : (m, 3) end points/normals mapped into the start world.
-    moved_s (n,) / moved_e (m,) bool from moved_mask. hypotheses : (4, 4) start -> end motions from
+    moved_s (n,) / moved_e (m,) bool from change_masks. hypotheses : (4, 4) start -> end motions from
     cross-state correspondences (part_motion.feature_motions); when any of them explains enough points,
     parts come from them only (refined with ICP), which separates flush parts that one spatial cluster
     holds; the shape-prior search over cluster pairs is the fallback for objects without texture.

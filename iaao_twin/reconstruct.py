@@ -26,7 +26,7 @@ from . import global_align, joint_fit, kinematic_tree, moving_parts, part_labels
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
-from .joints import Joint, transform_points
+from .joints import Joint, rotation_angle_deg, transform_points
 from .twin_format import Part, Twin, save_twin
 
 
@@ -181,7 +181,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         if al.alternatives:
             notes.append(f"global alignment: {1 + len(al.alternatives)} turns explain the base about as well "
                          f"(a symmetric body), {n_tried} worked out; kept the one whose moving parts explain "
-                         f"the data with the least motion, {part_motion.rotation_angle_deg(G):.1f} deg")
+                         f"the data with the least motion, {rotation_angle_deg(G):.1f} deg")
     with timer("part_motion"):
         motions = [np.eye(4)]
         for p in found:
@@ -276,7 +276,7 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     simplest explanation's so far: the Occam prior decides there without a search (the cabinet's
     180-degree turn at 64 x 512 px cost 77 s; its right explanation leaves 12 % of the points unexplained,
     interior seen in one state only, so the data term alone could not rule the turn out)."""
-    S, E = data["start"].g, data["end"].g
+    S = data["start"].g
     turns = []
     for G in [al.T_start_from_end] + al.alternatives:
         change = _change(data, G, voxel)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from iaao_twin import gaussians as gs
@@ -203,8 +204,8 @@ def test_kinematic_tree_hangs_a_part_on_the_hinge_it_turns_about_not_on_the_base
     pts = np.r_[base, arm1, arm2]
     labels = np.r_[np.zeros(len(base), int), np.ones(len(arm1), int), np.full(len(arm2), 2)]
     motions = [np.eye(4), M1, M1 @ J2]
-    assert kinematic_tree.hinge_gap(motions[2], arm2, base, 0.03) > 0.1
-    assert kinematic_tree.hinge_gap(J2, arm2, arm1, 0.03) < 0.03
+    assert kinematic_tree.hinge_gap(motions[2], arm2, cKDTree(base), 0.03) > 0.1
+    assert kinematic_tree.hinge_gap(J2, arm2, cKDTree(arm1), 0.03) < 0.03
     assert kinematic_tree.build_tree(pts, labels, motions, voxel=0.01) == [-1, 0, 1]
 
 
