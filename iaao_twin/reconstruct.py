@@ -182,6 +182,9 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             notes.append(f"global alignment: {1 + len(al.alternatives)} turns explain the base about as well "
                          f"(a symmetric body), {n_tried} worked out; kept the one whose moving parts explain "
                          f"the data with the least motion, {rotation_angle_deg(G):.1f} deg")
+        if ex.hidden:
+            notes.append("moving parts sought among the points hidden in the other state too (a part moving "
+                         "within its own footprint, e.g. a rocker or a pressed button)")
     with timer("part_motion"):
         motions = [np.eye(4)]
         for p in found:
@@ -264,6 +267,7 @@ class Explanation:
     Qn: np.ndarray
     unexplained: float
     travel: float
+    hidden: bool = False  # the parts were sought among the hidden points of both states too
 
 
 def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, voxel: float,
@@ -277,17 +281,18 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     180-degree turn at 64 x 512 px cost 77 s; its right explanation leaves 12 % of the points unexplained,
     interior seen in one state only, so the data term alone could not rule the turn out)."""
     S = data["start"].g
-    turns = []
-    for G in [al.T_start_from_end] + al.alternatives:
-        change = _change(data, G, voxel)
-        pool_s = change[4]
-        floor = float(np.sum(np.linalg.norm(transform_points(np.linalg.inv(G), S.points[~pool_s])
-                                            - S.points[~pool_s], axis=1)) / S.n)
-        turns.append((floor, G, change))
+    entries = []
+    for turn, G in enumerate([al.T_start_from_end] + al.alternatives):
+        Q, Qn, moved_s, moved_e, pools = _change(data, G, voxel)
+        for pool_s, pool_e, hidden in pools:
+            floor = float(np.sum(np.linalg.norm(transform_points(np.linalg.inv(G), S.points[~pool_s])
+                                                - S.points[~pool_s], axis=1)) / S.n)
+            entries.append((floor, turn, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden))
     done: list[Explanation] = []
+    turns_done: set[int] = set()
     # the least-moving turns first: their explanations rule the others out soonest (179's chair: the
     # unturned base, then its 72-degree turn would have cost 100 s)
-    for floor, G, (Q, Qn, moved_s, moved_e, pool_s, pool_e) in sorted(turns, key=lambda x: x[0]):
+    for floor, turn, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden in sorted(entries, key=lambda x: x[0]):
         if done and done[simplest(done, tie)].travel <= floor:
             continue
         hyps = []
@@ -298,8 +303,15 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
             hyps = [T for T, _ in fm]
         parts = moving_parts.split_moving(S.points, S.normals, pool_s, Q, Qn, pool_e, voxel, min_points,
                                           cfg.max_parts, cfg.seed, hypotheses=hyps)
-        done.append(Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e)))
-    return done[simplest(done, tie)], len(done)
+        if hidden:
+            # hidden points are no evidence of motion by themselves: a part must move points seen to move
+            # in both states (the oven's interior, seen open only, paired with its closed door at 90 deg)
+            parts = [p for p in parts if np.count_nonzero(moved_s[p.idx_start]) >= min_points
+                     and np.count_nonzero(moved_e[p.idx_end]) >= min_points]
+        done.append(Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e),
+                                hidden=hidden))
+        turns_done.add(turn)
+    return done[simplest(done, tie)], len(turns_done)
 
 
 def explanation_cost(G: np.ndarray, parts: list[moving_parts.MovingPart], P: np.ndarray, moved_s: np.ndarray,
@@ -326,9 +338,11 @@ def simplest(explanations: list[Explanation], tie: float = 0.01) -> int:
                key=lambda k: explanations[k].travel)
 
 
-def _change(data: dict[str, StateData], G: np.ndarray, voxel: float, one_sided: float = 0.1):
-    """Change detection under the global alignment G: (Q, Qn, moved_s (n,), moved_e (m,), pool_s, pool_e),
-    the pools being the points the moving parts are sought among."""
+def _change(data: dict[str, StateData], G: np.ndarray, voxel: float, one_sided: float = 0.1,
+            two_sided: float = 0.5):
+    """Change detection under the global alignment G: (Q, Qn, moved_s (n,), moved_e (m,), pools), each pool
+    (pool_s (n,), pool_e (m,), hidden) a choice of the points the moving parts are sought among; hidden:
+    the hidden points of both states are in it."""
     S, E = data["start"].g, data["end"].g
     Q = transform_points(G, E.points)
     Qn = E.normals @ G[:3, :3].T
@@ -336,16 +350,25 @@ def _change(data: dict[str, StateData], G: np.ndarray, voxel: float, one_sided: 
     moved_s, hidden_s = moving_parts.change_masks(S.points, Q, data["end"].images, np.linalg.inv(G), tau,
                                                   margin)
     moved_e, hidden_e = moving_parts.change_masks(Q, S.points, data["start"].images, np.eye(4), tau, margin)
+    n_s, n_e = np.count_nonzero(moved_s), np.count_nonzero(moved_e)
     # one-sided evidence: a lid that closed leaves its open place empty (moved at the start) but lies where
     # no start camera could look (hidden at the end, 100015: 19,800 moved start points, 500 end ones); the
     # hidden points then stand in as the other side of the motion. Only then: every other shared asset and
     # built-in scene has ratios of 0.2 or more, and at 0.2 (storage) the hidden points gave an extra part
     pool_s, pool_e = moved_s, moved_e
-    if np.count_nonzero(moved_e) < one_sided * np.count_nonzero(moved_s):
+    if n_e < one_sided * n_s:
         pool_e = moved_e | hidden_e
-    elif np.count_nonzero(moved_s) < one_sided * np.count_nonzero(moved_e):
+    elif n_s < one_sided * n_e:
         pool_s = moved_s | hidden_s
-    return Q, Qn, moved_s, moved_e, pool_s, pool_e
+    pools = [(pool_s, pool_e, False)]
+    # a part that moves within its own footprint (100952's rocker tilting 8 deg) shows each state's moved
+    # points where the other state's are hidden behind them: both states then have many hidden points
+    # (0.83 / 0.88 of the moved ones there; at most 0.23 on one side for every other shared asset and
+    # built-in scene, whose hidden points are insides seen in one state), and the parts are also sought
+    # with the hidden points of both states in the pools; the simplest explanation decides
+    if min(np.count_nonzero(hidden_s) / max(n_s, 1), np.count_nonzero(hidden_e) / max(n_e, 1)) >= two_sided:
+        pools.append((moved_s | hidden_s, moved_e | hidden_e, True))
+    return Q, Qn, moved_s, moved_e, pools
 
 
 def part_label(model: joint_fit.JointModel, points: np.ndarray) -> str:

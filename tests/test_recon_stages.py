@@ -402,3 +402,66 @@ def test_a_closed_lid_is_hidden_not_moved_and_still_found():
     parts = moving_parts.split_moving(ps, ns, moved_s, qe, ne, moved_e | hidden_e, voxel=0.008, min_points=50)
     assert len(parts) == 1
     assert np.allclose(parts[0].T[:3, 3], [0, 0, -0.1], atol=0.002)
+
+
+def _plate_state(theta_deg: float, step: float, cams: np.ndarray, K: np.ndarray, size: int):
+    """A 0.6 x 0.6 plate facing +x, tilted theta about the world y axis through its centre, in front of a
+    wall at x = -0.1: the plate's front face points (n, 3), normals (n, 3), and ray-cast depth images
+    (V, size, size) seen from the cameras cams (V, 4, 4) (OpenGL convention)."""
+    R = Rotation.from_rotvec([0, np.deg2rad(theta_deg), 0]).as_matrix()
+    g = np.arange(-0.3, 0.3 + 1e-9, step)
+    Y, Z = np.meshgrid(g, g)
+    local = np.stack([np.full(Y.size, 0.02), Y.ravel(), Z.ravel()], 1)
+    n_world = R @ [1.0, 0, 0]
+    u, r = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)
+    depth = []
+    for T in cams:
+        d_cam = np.stack([(u - K[0, 2]) / K[0, 0], -(r - K[1, 2]) / K[1, 1], -np.ones_like(u)], -1)
+        d = d_cam @ T[:3, :3].T  # world ray per pixel, travelling 1 along the camera's -z per unit depth
+        C = T[:3, 3]
+        t_wall = (-0.1 - C[0]) / d[..., 0]
+        t_plate = (n_world @ (R @ [0.02, 0, 0]) - n_world @ C) / (d @ n_world)
+        hit = C + t_plate[..., None] * d
+        loc = hit @ R  # into the plate's own frame
+        on = (np.abs(loc[..., 1]) <= 0.3) & (np.abs(loc[..., 2]) <= 0.3) & (t_plate > 0)
+        depth.append(np.where(on, np.minimum(t_plate, t_wall), t_wall).astype(np.float32))
+    return local @ R.T, np.tile(n_world, (len(local), 1)), np.stack(depth)
+
+
+def test_a_rocker_tilting_within_its_own_footprint_is_found_among_hidden_points():
+    # a rocker plate tilting 8 deg about its middle: in each state the end that stands out has moved (its
+    # place is empty in the other state), the other end is hidden behind the other state's surface; the
+    # moved points alone are explained as well by sliding the top end onto the bottom one (100952 came
+    # out 80.9 deg off that way), the hidden points of both states pin down the true tilt
+    from iaao_twin.reconstruct import ReconstructConfig, StateData, _change, _explain_states
+
+    K = np.array([[150.0, 0, 64], [0, 150.0, 64], [0, 0, 1]])
+    cams = []
+    for dy in (-0.2, 0.2):  # two views in front of the plate, looking down -x (camera -z)
+        T = np.eye(4)
+        T[:3, :3] = np.array([[0, 0, 1], [1, 0, 0], [0, 1, 0]], float)
+        T[:3, 3] = [2.0, dy, 0.0]
+        cams.append(T)
+    cams = np.stack(cams)
+    data = {}
+    for name, theta in (("start", 6.0), ("end", -2.0)):
+        P, N, depth = _plate_state(theta, 0.005, cams, K, 128)
+        n = len(P)
+        g = gs.Gaussians(P, np.full((n, 3), 0.5), N, np.full((n, 3), 0.004), np.ones(n), np.tile([1.0, 0, 0, 0], (n, 1)),
+                         np.ones(n, np.int32))
+        images = gs.StateImages(depth_m=depth, mask=None, rgb=np.zeros(depth.shape + (3,), np.uint8), K_cv=K,
+                                T_world_cam_gl=cams)
+        data[name] = StateData(None, images, g, None)
+    voxel = 0.008
+    Q, Qn, moved_s, moved_e, pools = _change(data, np.eye(4), voxel)
+    top = data["start"].g.points[:, 2] > 0.22
+    assert moved_s[top].mean() > 0.9 and not moved_s[~top & (data["start"].g.points[:, 2] < 0)].any()
+    assert pools[-1][2]  # hidden points on both sides: the hidden pool is offered
+    al = global_align.AlignResult(np.eye(4), 1.0, 1.0, 0.0, 1)
+    cfg = ReconstructConfig(features=False)
+    ex, _ = _explain_states(data, al, voxel, 50, cfg)
+    T_true = joint_transform("revolute", [0, 0, 0], [0, 1, 0], np.deg2rad(-8.0))
+    assert len(ex.parts) == 1 and ex.hidden
+    P = data["start"].g.points
+    err = np.linalg.norm(transform_points(ex.parts[0].T, P) - transform_points(T_true, P), axis=1)
+    assert err.max() < 0.004
