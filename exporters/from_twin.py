@@ -33,7 +33,7 @@ class TwinLinks:
     part_to_link: dict[str, str]
     joint_to_robot: dict[str, str]
     T_world_link_start: dict[str, np.ndarray]  # link name -> (4, 4)
-    link_meshes: dict[str, trimesh.Trimesh]  # link name -> visual mesh in the link frame
+    link_meshes: dict[str, trimesh.Trimesh | None]  # link name -> visual mesh in the link frame (None: helper)
     notes: list[str] = field(default_factory=list)
 
 
@@ -109,7 +109,7 @@ def twin_to_links(twin_dir: Path, damping: float = 0.0, friction: float = 0.0) -
     taken: set[str] = set()
     part_to_link = {p.id: safe_name(p.label if p.is_base is False and p.label else p.id, taken)
                     for p in sorted(twin.parts, key=lambda p: not p.is_base)}
-    meshes = {p.id: load_part_mesh(twin_dir / p.mesh, p.id) for p in twin.parts}
+    meshes = {p.id: load_part_mesh(twin_dir / p.mesh, p.id) for p in twin.parts if p.mesh}
     joint_of_child = {j.child: j for j in twin.joints}
     T_start: dict[str, np.ndarray] = {}
     for p in twin.parts:
@@ -135,6 +135,10 @@ def twin_to_links(twin_dir: Path, damping: float = 0.0, friction: float = 0.0) -
     links, link_meshes = [], {}
     for p in twin.parts:
         lname = part_to_link[p.id]
+        if p.id not in meshes:  # a helper link (screw motion): no geometry, the exporter gives it a tiny mass
+            link_meshes[lname] = None
+            links.append(Link(name=lname))
+            continue
         mesh = meshes[p.id].copy()
         mesh.apply_transform(np.linalg.inv(T_start[p.id]))
         link_meshes[lname] = mesh

@@ -169,8 +169,17 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
     gt = read_json(gt_path, "ground-truth file")
     gt_joints = [Joint.from_dict(jd) for jd in gt.get("joints", []) if jd.get("moving", True)]
     from_urdf = urdf_motions(gt_path.parent.parent, gt_joints)
+    # a GT joint's child moves with its parent link's joints too (a screw: a turn on a slide's helper link)
+    gt_world = {}
+    by_child = {g.child: g for g in gt_joints}
+    for g in gt_joints:
+        M, cur = g.motion(), g.parent
+        while cur in by_child:
+            M = by_child[cur].motion() @ M
+            cur = by_child[cur].parent
+        gt_world[g.name] = M
     # the asset's frame is the capture's world only without re-placement or scaling: check, else gt.json
-    urdf_vs_json = {g.name: float(np.abs(from_urdf[g.name] - g.motion()).max()) for g in gt_joints
+    urdf_vs_json = {g.name: float(np.abs(from_urdf[g.name] - gt_world[g.name]).max()) for g in gt_joints
                     if g.name in from_urdf}
     from_urdf = {k: v for k, v in from_urdf.items() if urdf_vs_json[k] < 1e-6}
     d0, d1 = mujoco_state(m, "start"), mujoco_state(m, "end")
@@ -184,8 +193,9 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
         tj, gj = j.name, g.name
         link = meta["parts"][j.child]
         M_model = body_pose(m, d1, link) @ np.linalg.inv(body_pose(m, d0, link))
-        M_gt = from_urdf.get(g.name, g.motion())
-        centroid = np.asarray(trimesh.load(twin_dir / twin.part(j.child).mesh, force="mesh").vertices).mean(axis=0)
+        M_gt = from_urdf.get(g.name, gt_world[g.name])
+        mesh = twin_dir / twin.geometry_part(j.child).mesh  # a screw's helper link: the part it carries
+        centroid = np.asarray(trimesh.load(mesh, force="mesh").vertices).mean(axis=0)
         c_model = M_model[:3, :3] @ centroid + M_model[:3, 3]
         c_gt = M_gt[:3, :3] @ centroid + M_gt[:3, 3]
         rot = _rot_deg(M_model[:3, :3] @ M_gt[:3, :3].T)

@@ -141,7 +141,8 @@ def match_joints(pred: list[Joint], gt: list[Joint]) -> tuple[list[tuple[int, in
 # ---------------------------------------------------------------- evaluation
 
 def _part_meshes(twin: Twin, twin_dir: Path) -> dict[str, trimesh.Trimesh]:
-    return {p.id: load_mesh(twin_dir / p.mesh) for p in twin.parts}
+    """Part id -> mesh; a helper link without geometry (screw motion) has the mesh of the part on it."""
+    return {p.id: load_mesh(twin_dir / twin.geometry_part(p.id).mesh) for p in twin.parts}
 
 
 def _mean(values: list[float | None]) -> float | None:
@@ -175,7 +176,8 @@ def evaluate(twin_dir: Path, gt_dir: Path, n_samples: int = CD_SAMPLES, seed: in
     child_ids = {j.child for j in twin.joints}
     static = _concat([m for pid, m in pred_meshes.items() if pid not in child_ids])
     cd_s = _cd(static, gt_static, n_samples, seed, "CD-s", notes)
-    cd_w = _cd(_concat(list(pred_meshes.values())), _concat([gt_static, *gt_meshes.values()]),
+    cd_w = _cd(_concat([m for pid, m in pred_meshes.items() if twin.part(pid).mesh]),
+               _concat([gt_static, *gt_meshes.values()]),
                n_samples, seed, "CD-w", notes)
 
     summary = {

@@ -2,7 +2,8 @@
 reconstruction would produce.
 
 Parts: "base" = gt/meshes/start_static.ply, and one part per moving joint i = start_dynamic_<i>.ply
-(named <label>_<i>, e.g. door_0). Joints: the moving joints of gt.json, their parent mapped to the part
+(named <label>_<i>, e.g. door_0); a joint whose child link has no mesh (a screw's helper link) gives a
+part without geometry. Joints: the moving joints of gt.json, their parent mapped to the part
 whose mesh group holds the parent link. The global motion is copied from gt.json.
 """
 
@@ -47,14 +48,19 @@ def write_gt_twin(capture_dir: Path, twin_dir: Path, overwrite: bool = False) ->
         j = Joint.from_dict({**jd, "parent": group_part.get(parent_group, "base"), "child": pid})
         j.extra = {}
         joints.append(j)
-        parts.append(Part(pid, jd.get("label", "") or pid, f"parts/{pid}.obj", False))
-        meshes[pid] = gt_dir / jd.get("mesh_start", f"meshes/start_dynamic_{k}.ply")
+        mesh = jd.get("mesh_start", f"meshes/start_dynamic_{k}.ply")
+        # no mesh: a helper link (a screw's slide carries the link that turns), no geometry of its own
+        parts.append(Part(pid, jd.get("label", "") or pid, f"parts/{pid}.obj" if mesh else "", False))
+        if mesh:
+            meshes[pid] = gt_dir / mesh
     twin = Twin(parts=parts, joints=joints,
                 global_motion=np.asarray(gt.get("global_motion", np.eye(4)), dtype=float),
                 notes=[f"ground-truth twin of {capture_dir.absolute()}"])
     with atomic_output_dir(Path(twin_dir), overwrite) as tmp:
         (tmp / "parts").mkdir()
         for p in parts:
+            if not p.mesh:
+                continue
             if not meshes[p.id].is_file():
                 raise UserError(f"ground-truth mesh {meshes[p.id]} is missing; re-run capture")
             mesh = trimesh.load(meshes[p.id], force="mesh", process=False)

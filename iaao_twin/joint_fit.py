@@ -6,6 +6,10 @@ and judged by how far they move the part's own points from where T puts them (th
 metres): the revolute residual is the slide |t . d|, the prismatic one the RMS of the rotation's effect on
 the points. A tiny rotation with a slide fits a revolute joint about a far-away axis exactly, so a
 revolute joint also needs a rotation above `min_angle_deg` and its axis near the part.
+
+A screw (a cap that turns and rises, a swivel seat that turns and lifts) is neither: when the turn's
+slide is seen in the data (`slide_observed`), it becomes two joints, a slide along the axis and a turn
+about it (`split_screw`), with a helper link between them, as PartNet-Mobility models it.
 """
 
 from __future__ import annotations
@@ -83,6 +87,29 @@ def fit_joint(T: np.ndarray, points: np.ndarray, cfg: JointFitConfig = JointFitC
     dist = float(np.linalg.norm(t_pri))
     eligible = np.degrees(theta) >= cfg.min_angle_deg and axis_dist <= cfg.max_axis_dist * size
     return JointModel("prismatic", t_pri / max(dist, 1e-12), c, dist, res_rev, res_pri, bool(eligible))
+
+
+def split_screw(T: np.ndarray, points: np.ndarray) -> tuple[JointModel, JointModel]:
+    """(slide, turn) of the screw motion (4, 4) T of a part whose (n, 3) start points are `points`: a
+    prismatic joint along the axis, then a revolute joint about the axis line at its start position
+    (the two commute, so turn-then-slide gives the same motion). Both fit T exactly."""
+    P = np.asarray(points, dtype=float)
+    d, o, theta, slide = revolute_from_transform(T, P.mean(0))
+    moved = transform_points(T, P)
+    res_pri = float(np.sqrt(np.mean(np.sum((moved - P - (moved - P).mean(0)) ** 2, 1))))
+    s = 1.0 if slide >= 0 else -1.0
+    return (JointModel("prismatic", s * d, o, abs(slide), abs(slide), 0.0, revolute_eligible=False),
+            JointModel("revolute", d, o, theta, 0.0, res_pri))
+
+
+def slide_observed(matched_screw: float, matched_turn: float, slide: float, voxel: float,
+                   keep: float = 0.9) -> bool:
+    """Is a revolute fit's slide along its axis real? It must exceed a voxel and dropping it must lose
+    more than 1 - keep of the part's matched points (matched_* : fractions of the part's points on the
+    other state's surface under the full motion and under the turn alone). A door's front slides along
+    itself: its 2 cm slide (fridge, 3 voxels, only its edges face along the axis) loses 0.2 % of the
+    matches; 179's seat lifting 5 cm loses 53 %."""
+    return abs(slide) > voxel and matched_turn < keep * matched_screw
 
 
 def confidence(model: JointModel, fit_rmse: float, inlier_fraction: float, voxel: float) -> float:

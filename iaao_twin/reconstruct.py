@@ -230,7 +230,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     with timer("kinematic_tree"):
         tree_parents = kinematic_tree.build_tree(S.points, lab_s, motions, voxel)
     with timer("joint_fit"):
-        joints, part_names = _fit_joints(S.points, S.normals, lab_s, Q, lab_e, motions, tree_parents, voxel,
+        joints, part_names = _fit_joints(S.points, S.normals, lab_s, Q, Qn, lab_e, motions, tree_parents, voxel,
                                          (data["end"].images, np.linalg.inv(G), margin),
                                          cfg, notes)
     twin = Twin(parts=[], joints=joints, global_motion=G, timings=timer.timings, notes=notes)
@@ -382,18 +382,19 @@ def part_label(model: joint_fit.JointModel, points: np.ndarray) -> str:
     return "lid" if model.origin[2] <= zmid else "door"
 
 
-def _fit_joints(P, Pn, lab_s, Q, lab_e, motions, parents, voxel, end_view, cfg, notes):
+def _fit_joints(P, Pn, lab_s, Q, Qn, lab_e, motions, parents, voxel, end_view, cfg, notes):
     """Joint per moving part, relative to its parent; parts that did not move are folded into notes.
 
     end_view : (end-state images, T_end_from_start (4, 4), margin). The inlier fraction behind the
     confidence counts only the part's points that some end camera can see after the motion: a door's
     front that ends up facing the floor is unseen, not unexplained (it made a right oven door look doubtful).
+    A screw motion whose slide the data show gives two joints through a helper link `<part>_slider`.
     """
     names = ["base"] + [f"part_{k}" for k in range(1, len(motions))]
     tree_q = cKDTree(Q)
     joints: list[Joint] = []
     for k in range(1, len(motions)):
-        pts = P[lab_s == k]
+        pts, nrm = P[lab_s == k], Pn[lab_s == k]
         rel = np.linalg.inv(motions[parents[k]]) @ motions[k]
         model = joint_fit.fit_joint(rel, pts)
         if model is None:
@@ -407,16 +408,29 @@ def _fit_joints(P, Pn, lab_s, Q, lab_e, motions, parents, voxel, end_view, cfg, 
         free, occ = moving_parts.visibility_votes(transform_points(T_es, moved), obs_e, margin)
         seen = ok | (free + occ > 0)
         inlier_fraction = float(ok.sum() / max(seen.sum(), 1))
-        conf = joint_fit.confidence(model, rmse, inlier_fraction, voxel)
-        label = part_label(model, pts)
-        j = joint_fit.to_joint(model, f"joint_{k}", names[parents[k]], names[k], label=label,
-                               residual=model.residual, confidence=conf,
-                               extra={"fit_rmse": rmse, "inlier_fraction": inlier_fraction,
-                                      "n_points": int(len(pts))})
-        if conf < cfg.min_confidence:
-            j.extra["low_confidence"] = True
-            notes.append(f"low confidence ({conf:.2f}) for {j.name} ({j.type}, {names[k]}): check it")
-        joints.append(j)
+        models = [(model, names[parents[k]], names[k], f"joint_{k}")]
+        if model.type == "revolute":
+            turn = motions[parents[k]] @ model.transform()
+            fractions = [float(np.mean(part_motion.matched(transform_points(T, pts), nrm @ T[:3, :3].T, tree_q,
+                                                           Qn, 2 * voxel, min_cos=0.5)))
+                         for T in (motions[k], turn)]
+            if joint_fit.slide_observed(*fractions, model.residual_revolute, voxel):
+                slide, turn_model = joint_fit.split_screw(rel, pts)
+                helper = f"{names[k]}_slider"
+                models = [(slide, names[parents[k]], helper, f"joint_{k}_slide"),
+                          (turn_model, helper, names[k], f"joint_{k}")]
+                notes.append(f"{names[k]} turns {np.degrees(turn_model.value):.1f} deg and slides "
+                             f"{slide.value:.4f} along the same axis (a screw): two joints through {helper}; "
+                             f"the turn alone keeps {fractions[1]:.2f} of the {fractions[0]:.2f} matched points")
+        for m, parent, child, jname in models:
+            conf = joint_fit.confidence(m, rmse, inlier_fraction, voxel)
+            j = joint_fit.to_joint(m, jname, parent, child, label=part_label(m, pts), residual=m.residual,
+                                   confidence=conf, extra={"fit_rmse": rmse, "inlier_fraction": inlier_fraction,
+                                                           "n_points": int(len(pts))})
+            if conf < cfg.min_confidence:
+                j.extra["low_confidence"] = True
+                notes.append(f"low confidence ({conf:.2f}) for {j.name} ({j.type}, {names[k]}): check it")
+            joints.append(j)
     if not joints:
         notes.append("no articulated part found: the object is one rigid body in both states")
     return joints, names
@@ -461,6 +475,9 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
         m.export(tmp / "parts" / f"{name}.obj")
         label = "base" if k == 0 else next((j.label for j in joints if j.child == name), "rigid piece")
         parts.append(Part(id=name, label=label, mesh=f"parts/{name}.obj", is_base=k == 0, n_points=n_pts))
+    for j in joints:  # the helper links of screw motions: no geometry of their own
+        if j.child not in names:
+            parts.append(Part(id=j.child, label="slider", mesh="", is_base=False))
     return parts
 
 

@@ -22,7 +22,7 @@ from .joints import Joint
 class Part:
     id: str
     label: str
-    mesh: str  # path relative to the twin folder, e.g. "parts/base.obj"
+    mesh: str  # path relative to the twin folder, e.g. "parts/base.obj"; "" = a helper link, no geometry
     is_base: bool
     n_points: int = 0
 
@@ -46,6 +46,14 @@ class Twin:
     @property
     def base(self) -> Part:
         return next(p for p in self.parts if p.is_base)
+
+    def geometry_part(self, part_id: str) -> Part:
+        """The part itself, or for a helper link without geometry (between the slide and the turn of a
+        screw motion) the part that hangs from it."""
+        part = self.part(part_id)
+        while not part.mesh:
+            part = self.part(next(j.child for j in self.joints if j.parent == part.id))
+        return part
 
 
 def save_twin(twin: Twin, root: Path) -> None:
@@ -88,9 +96,13 @@ def load_twin(root: Path, check_meshes: bool = True) -> Twin:
             if end not in ids:
                 raise UserError(f"{root / 'twin.json'}: joint {j.name} has unknown {end_name} part {end!r}")
         joints.append(j)
+    for p in parts:
+        if not p.mesh and (p.is_base or not any(jd.get("parent") == p.id for jd in data.get("joints", []))):
+            raise UserError(f"{root / 'twin.json'}: part {p.id} has no mesh; only a helper link that another "
+                            "part hangs from may have none")
     if check_meshes:
         for p in parts:
-            if not (root / p.mesh).is_file():
+            if p.mesh and not (root / p.mesh).is_file():
                 raise UserError(f"part {p.id}: mesh {root / p.mesh} is missing; re-run reconstruct")
     gm = np.asarray(data.get("global_motion", np.eye(4)), dtype=float)
     known = {"version", "parts", "joints", "global_motion", "static_parts", "timings", "notes"}

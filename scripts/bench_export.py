@@ -34,6 +34,8 @@ def reconstruction_like(twin: Path, out: Path, seed: int = 0) -> Path:
     rng = np.random.default_rng(seed)
     data = json.loads((twin / "twin.json").read_text())
     for p in data["parts"]:
+        if not p["mesh"]:  # a screw's helper link has no geometry
+            continue
         m = trimesh.load(twin / p["mesh"], force="mesh")
         blob = watertight_remesh(m, 64, seed)
         blob.vertices += rng.normal(scale=1e-3, size=blob.vertices.shape)

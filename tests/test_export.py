@@ -225,3 +225,50 @@ def test_contact_exclusion_frees_an_overlapping_drawer(tmp_path):
     jammed = {j["joint"]: j for j in sweep_model(twin / "mjcf" / "no_exclude.xml")["joints"]}
     assert ok["drawer_slide"]["pass"] and ok["drawer_slide"]["swept_fraction"] > 0.97
     assert jammed["drawer_slide"]["swept_fraction"] < 0.5 and not jammed["drawer_slide"]["pass"]
+
+
+def test_screw_motion_through_a_helper_link(tmp_path):
+    """A cap that turns and rises: a slide to a helper link without geometry, then a turn; the URDF and
+    MuJoCo models carry the cap along the screw motion and the helper gets a tiny mass, no geometry."""
+    import json
+
+    import yourdfpy
+
+    from iaao_twin.joints import Joint
+    from test_export_fixtures import box
+
+    meshes = {"base": box([0, 0, 0.2], [0.3, 0.3, 0.4]), "cap": box([0.02, 0, 0.45], [0.12, 0.08, 0.1])}
+    axis_point = np.array([0.0, 0.0, 0.4])
+    joints = [Joint("cap_lift", "prismatic", "base", "cap_slider", axis_point, [0, 0, 1], 0.0, 0.05, (0.0, 0.05)),
+              Joint("cap_turn", "revolute", "cap_slider", "cap", axis_point, [0, 0, 1], 0.0, 1.4, (0.0, 1.4))]
+    twin = write_box_twin(tmp_path / "twin", joints=joints, meshes=meshes)
+    rec = json.loads((twin / "twin.json").read_text())
+    rec["parts"].append({"id": "cap_slider", "label": "slider", "mesh": "", "is_base": False, "n_points": 0})
+    (twin / "twin.json").write_text(json.dumps(rec))
+    loaded = load_twin(twin)
+    assert loaded.geometry_part("cap_slider").id == "cap"
+    export_twin(ExportConfig(twin=twin, **CHEAP))
+    u = yourdfpy.URDF.load(str(twin / "urdf" / "model.urdf"), build_scene_graph=True, load_meshes=False)
+    cap_vertices = trimesh.load(twin / "parts" / "cap.obj", force="mesh", process=False).vertices
+    screw = joints[0].motion() @ joints[1].motion()
+    assert np.allclose(screw[:3, 3] @ [0, 0, 1], 0.05) and np.isclose(np.trace(screw[:3, :3]), 1 + 2 * np.cos(1.4))
+    for state, M in (("start", np.eye(4)), ("end", screw)):
+        u.update_cfg({j.name: getattr(j, f"value_{state}") for j in joints})
+        got = _world_vertices_at(u, "cap", twin / "urdf" / "meshes" / "visual" / "cap_visual.obj")
+        np.testing.assert_allclose(got, cap_vertices @ M[:3, :3].T + M[:3, 3], atol=1e-9)
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(str(twin / "mjcf" / "model.xml"))
+    helper = m.body("slider")
+    assert helper.geomnum[0] == 0 and 0 < m.body_mass[helper.id] < 0.01
+    from exporters.verify import VerifyConfig, verify
+
+    r = verify(VerifyConfig(twin=twin, progress=False))
+    assert r["kinematics"]["pass"] and r["load"]["pass"]
+    # a part without a mesh that nothing hangs from is refused with one clear line
+    rec["parts"].append({"id": "ghost", "label": "ghost", "mesh": "", "is_base": False})
+    (twin / "twin.json").write_text(json.dumps(rec))
+    from iaao_twin.errors import UserError
+
+    with pytest.raises(UserError, match="ghost has no mesh"):
+        load_twin(twin)

@@ -465,3 +465,39 @@ def test_a_rocker_tilting_within_its_own_footprint_is_found_among_hidden_points(
     P = data["start"].g.points
     err = np.linalg.norm(transform_points(ex.parts[0].T, P) - transform_points(T_true, P), axis=1)
     assert err.max() < 0.004
+
+
+def _matched_fraction(P, N, T, Q, Qn, tau):
+    X, Xn = transform_points(T, P), N @ T[:3, :3].T
+    return float(np.mean(part_motion.matched(X, Xn, cKDTree(Q), Qn, tau, min_cos=0.5)))
+
+
+def test_a_screw_is_split_into_a_slide_and_a_turn_only_when_the_slide_is_seen():
+    # a seat (a box with a flat top) turning 80 deg about z and lifting 5 cm: the turn alone puts its top
+    # 5 cm off and loses most matches, so the slide is real; a door plate turning 60 deg whose fit slid
+    # 2 cm along its hinge (seen only on its thin top and bottom edges) keeps its matches: one hinge
+    rng = np.random.default_rng(11)
+    voxel = 0.008
+    T_lift = np.eye(4)
+    T_lift[2, 3] = 0.05
+    for lo, hi, T_motion, screw in (
+            ([-0.25, -0.25, 0.4], [0.25, 0.25, 0.5], T_lift @ _rigid([0, 0, np.deg2rad(80)], [0, 0, 0]), True),
+            ([0.0, -0.01, 0.0], [0.5, 0.01, 1.2], _rigid([0, 0, 0], [0, 0, 0.02])
+             @ joint_transform("revolute", [0, 0, 0], [0, 0, 1], np.deg2rad(60)), False)):
+        P, N = _box_surface(lo, hi, 0.006, rng)
+        if not screw:  # the end state: the door where it truly is (the fit's slide is its error)
+            Q = transform_points(joint_transform("revolute", [0, 0, 0], [0, 0, 1], np.deg2rad(60)), P)
+        else:
+            Q = transform_points(T_motion, P)
+        Qn = N @ T_motion[:3, :3].T
+        model = joint_fit.fit_joint(T_motion, P)
+        assert model.type == "revolute"
+        full = _matched_fraction(P, N, T_motion, Q, Qn, 2 * voxel)
+        turn = _matched_fraction(P, N, model.transform(), Q, Qn, 2 * voxel)
+        assert joint_fit.slide_observed(full, turn, model.residual_revolute, voxel) == screw
+        if screw:
+            slide, turn_model = joint_fit.split_screw(T_motion, P)
+            assert slide.type == "prismatic" and slide.value == pytest.approx(0.05, abs=1e-9)
+            assert turn_model.type == "revolute" and np.degrees(turn_model.value) == pytest.approx(80, abs=1e-6)
+            np.testing.assert_allclose(slide.transform() @ turn_model.transform(), T_motion, atol=1e-9)
+            np.testing.assert_allclose(turn_model.transform() @ slide.transform(), T_motion, atol=1e-9)

@@ -157,3 +157,26 @@ def test_ground_truth_pairs_parallel_hinges_by_their_motion(tmp_path):
     assert sorted((row["joint"], row["gt_joint"]) for row in rows) == [("joint_0", "joint_1"),
                                                                        ("joint_1", "joint_0")]
     assert all(row["rotation_error_deg"] < 1e-3 for row in rows) and r["ground_truth"]["pass"]
+
+
+def test_ground_truth_of_a_screw_composes_the_slide_and_the_turn(shared_assets, tmp_path):
+    # 3763's cap turns on a helper link that slides (PartNet-Mobility's screw): the GT twin gets a part
+    # without geometry for the helper, and verify compares the cap's world motion with the GT turn composed
+    # with the GT slide under it (checked against the GT turn alone, the cap was 0.056 units off)
+    import os
+
+    os.environ.setdefault("VK_ICD_FILENAMES", "/usr/share/vulkan/icd.d/lvp_icd.json")
+    from sim_capture.capture import CaptureConfig, capture
+
+    cap = tmp_path / "bottle"
+    capture(CaptureConfig(source=str(shared_assets / "3763"), output=cap, views=4, resolution=64,
+                          contact_sheet=False, progress=False))
+    twin = tmp_path / "twin"
+    write_gt_twin(cap, twin)
+    loaded = load_twin(twin)
+    helpers = [p for p in loaded.parts if not p.mesh]
+    assert len(helpers) == 1 and loaded.geometry_part(helpers[0].id).mesh
+    export_twin(ExportConfig(twin=twin, **CHEAP))
+    r = verify(VerifyConfig(twin=twin, capture=cap, progress=False))
+    rows = r["ground_truth"]["joints"]
+    assert len(rows) == 2 and all(row["pass"] and row["centroid_error"] < 1e-6 for row in rows)
