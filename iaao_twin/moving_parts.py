@@ -31,37 +31,28 @@ def visibility_votes(points: np.ndarray, obs: StateImages, margin: float) -> tup
     points : (n, 3) in the world frame of `obs`. margin : depth tolerance (metres).
     Returns (free (n,) int, occupied (n,) int).
     """
-    from concurrent.futures import ThreadPoolExecutor
-
     V, H, W = obs.depth_m.shape
+    free = np.zeros(len(points), dtype=np.int32)
+    occ = np.zeros(len(points), dtype=np.int32)
     P = points.astype(np.float64)
     K = obs.K_cv
-
-    def count(views) -> tuple[np.ndarray, np.ndarray]:
-        free = np.zeros(len(points), dtype=np.int32)
-        occ = np.zeros(len(points), dtype=np.int32)
-        for v in views:
-            T_cam_world = np.linalg.inv(obs.T_world_cam_gl[v])
-            pc = P @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-            z = -pc[:, 2]
-            ok = z > 1e-6
-            u = np.floor(K[0, 0] * pc[:, 0] / np.where(ok, z, 1) + K[0, 2]).astype(np.int64)
-            r = np.floor(K[1, 1] * -pc[:, 1] / np.where(ok, z, 1) + K[1, 2]).astype(np.int64)
-            ok &= (u >= 0) & (u < W) & (r >= 0) & (r < H)
-            idx = np.flatnonzero(ok)
-            d = obs.depth_m[v, r[idx], u[idx]]
-            background = d <= 0
-            if obs.mask is not None:
-                background |= ~obs.mask[v, r[idx], u[idx]]
-            zi = z[idx]
-            free[idx] += (background | (d > zi + margin)).astype(np.int32)
-            occ[idx] += (~background & (np.abs(d - zi) <= margin)).astype(np.int32)
-        return free, occ
-
-    # numpy releases the GIL on these arrays: the views split over two threads (counts add up exactly)
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        halves = list(pool.map(count, (range(0, V, 2), range(1, V, 2))))
-    return halves[0][0] + halves[1][0], halves[0][1] + halves[1][1]
+    for v in range(V):
+        T_cam_world = np.linalg.inv(obs.T_world_cam_gl[v])
+        pc = P @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
+        z = -pc[:, 2]
+        ok = z > 1e-6
+        u = np.floor(K[0, 0] * pc[:, 0] / np.where(ok, z, 1) + K[0, 2]).astype(np.int64)
+        r = np.floor(K[1, 1] * -pc[:, 1] / np.where(ok, z, 1) + K[1, 2]).astype(np.int64)
+        ok &= (u >= 0) & (u < W) & (r >= 0) & (r < H)
+        idx = np.flatnonzero(ok)
+        d = obs.depth_m[v, r[idx], u[idx]]
+        background = d <= 0
+        if obs.mask is not None:
+            background |= ~obs.mask[v, r[idx], u[idx]]
+        zi = z[idx]
+        free[idx] += (background | (d > zi + margin)).astype(np.int32)
+        occ[idx] += (~background & (np.abs(d - zi) <= margin)).astype(np.int32)
+    return free, occ
 
 
 def change_masks(points: np.ndarray, other_points: np.ndarray, other_obs: StateImages,
