@@ -276,42 +276,60 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     turns), and how many were worked out: the fewest unexplained moved points (within `tie` of the best),
     then the least travel (a box turned round with its flaps swapped explains the data as well as its
     flaps opening, 100129). Turns are worked out from the least travel of the points no part can take
-    (outside the change pools) up, and one is not worked out when that travel already exceeds the
-    simplest explanation's so far: the Occam prior decides there without a search (the cabinet's
+    (outside the change pools; bounded from below, before change detection, by the points that have an
+    end point near them) up, and one is not worked out when that travel already exceeds the simplest
+    explanation's so far: the Occam prior decides there without a search (the cabinet's
     180-degree turn at 64 x 512 px cost 77 s; its right explanation leaves 12 % of the points unexplained,
     interior seen in one state only, so the data term alone could not rule the turn out)."""
-    S = data["start"].g
-    entries = []
-    for turn, G in enumerate([al.T_start_from_end] + al.alternatives):
-        Q, Qn, moved_s, moved_e, pools = _change(data, G, voxel)
-        for pool_s, pool_e, hidden in pools:
-            floor = float(np.sum(np.linalg.norm(transform_points(np.linalg.inv(G), S.points[~pool_s])
-                                                - S.points[~pool_s], axis=1)) / S.n)
-            entries.append((floor, turn, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden))
+    S, E = data["start"].g, data["end"].g
+    turns = []
+    for G in [al.T_start_from_end] + al.alternatives:
+        # a lower bound of the floor, before the change detection: the points with an end point within tau
+        # lie outside every pool (the cabinet's 180-degree turn at 64 x 512 px is then skipped without carving: moving_parts 14.7 -> 13.0 s)
+        d, _ = cKDTree(transform_points(G, E.points)).query(S.points, distance_upper_bound=2.0 * voxel,
+                                                            workers=-1)
+        turns.append((_travel(G, S.points[np.isfinite(d)], S.n), G))
     done: list[Explanation] = []
-    turns_done: set[int] = set()
+    n_turns = 0
     # the least-moving turns first: their explanations rule the others out soonest (179's chair: the
     # unturned base, then its 72-degree turn would have cost 100 s)
-    for floor, turn, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden in sorted(entries, key=lambda x: x[0]):
-        if done and done[simplest(done, tie)].travel <= floor:
+    for floor_lb, G in sorted(turns, key=lambda x: x[0]):
+        if done and done[simplest(done, tie)].travel <= floor_lb:
             continue
-        hyps = []
-        if cfg.features and pool_s.any() and pool_e.any():
-            fm = part_motion.feature_motions(data["start"].images, _moved_pixels(data["start"], pool_s),
-                                             data["end"].images, _moved_pixels(data["end"], pool_e), G, voxel,
-                                             seed=cfg.seed)
-            hyps = [T for T, _ in fm]
-        parts = moving_parts.split_moving(S.points, S.normals, pool_s, Q, Qn, pool_e, voxel, min_points,
-                                          cfg.max_parts, cfg.seed, hypotheses=hyps)
-        if hidden:
-            # hidden points are no evidence of motion by themselves: a part must move points seen to move
-            # in both states (the oven's interior, seen open only, paired with its closed door at 90 deg)
-            parts = [p for p in parts if np.count_nonzero(moved_s[p.idx_start]) >= min_points
-                     and np.count_nonzero(moved_e[p.idx_end]) >= min_points]
-        done.append(Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e),
-                                hidden=hidden))
-        turns_done.add(turn)
-    return done[simplest(done, tie)], len(turns_done)
+        Q, Qn, moved_s, moved_e, pools = _change(data, G, voxel)
+        worked = False
+        for floor, pool_s, pool_e, hidden in sorted(((_travel(G, S.points[~a], S.n), a, b, h) for a, b, h in pools),
+                                                    key=lambda x: x[0]):
+            if done and done[simplest(done, tie)].travel <= floor:
+                continue
+            done.append(_explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, min_points, cfg))
+            worked = True
+        n_turns += worked
+    return done[simplest(done, tie)], n_turns
+
+
+def _travel(G: np.ndarray, points: np.ndarray, n: int) -> float:
+    """Sum over (k, 3) start points of the distance the base's turn G (4, 4) carries them, over n."""
+    return float(np.sum(np.linalg.norm(transform_points(np.linalg.inv(G), points) - points, axis=1)) / n)
+
+
+def _explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, min_points, cfg) -> Explanation:
+    """Moving parts sought among the pools under the global alignment G (see _explain_states)."""
+    S = data["start"].g
+    hyps = []
+    if cfg.features and pool_s.any() and pool_e.any():
+        fm = part_motion.feature_motions(data["start"].images, _moved_pixels(data["start"], pool_s),
+                                         data["end"].images, _moved_pixels(data["end"], pool_e), G, voxel,
+                                         seed=cfg.seed)
+        hyps = [T for T, _ in fm]
+    parts = moving_parts.split_moving(S.points, S.normals, pool_s, Q, Qn, pool_e, voxel, min_points,
+                                      cfg.max_parts, cfg.seed, hypotheses=hyps)
+    if hidden:
+        # hidden points are no evidence of motion by themselves: a part must move points seen to move in
+        # both states (the oven's interior, seen open only, paired with its closed door at 90 deg)
+        parts = [p for p in parts if np.count_nonzero(moved_s[p.idx_start]) >= min_points
+                 and np.count_nonzero(moved_e[p.idx_end]) >= min_points]
+    return Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e), hidden=hidden)
 
 
 def explanation_cost(G: np.ndarray, parts: list[moving_parts.MovingPart], P: np.ndarray, moved_s: np.ndarray,
