@@ -285,7 +285,8 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     turns = []
     for G in [al.T_start_from_end] + al.alternatives:
         # a lower bound of the floor, before the change detection: the points with an end point within tau
-        # lie outside every pool (the cabinet's 180-degree turn at 64 x 512 px is then skipped without carving: moving_parts 14.7 -> 13.0 s)
+        # lie outside every pool (the cabinet's 180-degree turn at 64 x 512 px is then skipped without
+        # carving: moving_parts 14.7 -> 13.0 s)
         d, _ = cKDTree(transform_points(G, E.points)).query(S.points, distance_upper_bound=2.0 * voxel,
                                                             workers=-1)
         turns.append((_travel(G, S.points[np.isfinite(d)], S.n), G))
@@ -298,8 +299,8 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
             continue
         Q, Qn, moved_s, moved_e, pools = _change(data, G, voxel)
         worked = False
-        for floor, pool_s, pool_e, hidden in sorted(((_travel(G, S.points[~a], S.n), a, b, h) for a, b, h in pools),
-                                                    key=lambda x: x[0]):
+        floors = [(_travel(G, S.points[~a], S.n), a, b, h) for a, b, h in pools]
+        for floor, pool_s, pool_e, hidden in sorted(floors, key=lambda x: x[0]):
             if done and done[simplest(done, tie)].travel <= floor:
                 continue
             done.append(_explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, min_points, cfg))

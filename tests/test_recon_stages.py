@@ -447,8 +447,8 @@ def test_a_rocker_tilting_within_its_own_footprint_is_found_among_hidden_points(
     for name, theta in (("start", 6.0), ("end", -2.0)):
         P, N, depth = _plate_state(theta, 0.005, cams, K, 128)
         n = len(P)
-        g = gs.Gaussians(P, np.full((n, 3), 0.5), N, np.full((n, 3), 0.004), np.ones(n), np.tile([1.0, 0, 0, 0], (n, 1)),
-                         np.ones(n, np.int32))
+        g = gs.Gaussians(P, np.full((n, 3), 0.5), N, np.full((n, 3), 0.004), np.ones(n),
+                         np.tile([1.0, 0, 0, 0], (n, 1)), np.ones(n, np.int32))
         images = gs.StateImages(depth_m=depth, mask=None, rgb=np.zeros(depth.shape + (3,), np.uint8), K_cv=K,
                                 T_world_cam_gl=cams)
         data[name] = StateData(None, images, g, None)
