@@ -330,7 +330,38 @@ def _explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, mi
         # both states (the oven's interior, seen open only, paired with its closed door at 90 deg)
         parts = [p for p in parts if np.count_nonzero(moved_s[p.idx_start]) >= min_points
                  and np.count_nonzero(moved_e[p.idx_end]) >= min_points]
+        _claim_moved(parts, S.points, S.normals, Q, Qn, moved_s, moved_e, voxel)
     return Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e), hidden=hidden)
+
+
+def _claim_moved(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, near: float = 3.0) -> None:
+    """Give each part the moved points no part holds that lie within `near` voxels of its points and that
+    its motion lands on the other state's surface (normals agreeing). With the hidden points pooled, a
+    part's moved points may land on points that are neither moved nor hidden (seen in both states), which
+    the pools leave out: 100952's misaligned rocker left 2,455 of its 13,003 moved start points so, median
+    0.5 voxel from the end surface under its motion, and lost to two slid ends that explain less."""
+    tau = 2.0 * voxel
+    for side, (X, Xn, Y, Yn, moved) in enumerate(((P, Pn, Q, Qn, moved_s), (Q, Qn, P, Pn, moved_e))):
+        held = np.zeros(len(X), bool)
+        for p in parts:
+            held[p.idx_start if side == 0 else p.idx_end] = True
+        tree_y = cKDTree(Y)
+        for p in parts:
+            own = p.idx_start if side == 0 else p.idx_end
+            free = np.flatnonzero(moved & ~held)
+            if len(free) == 0 or len(own) == 0:
+                continue
+            d, _ = cKDTree(X[own]).query(X[free], distance_upper_bound=near * voxel, workers=-1)
+            cand = free[np.isfinite(d)]
+            T = p.T if side == 0 else np.linalg.inv(p.T)
+            ok = part_motion.matched(transform_points(T, X[cand]), Xn[cand] @ T[:3, :3].T, tree_y, Yn, tau,
+                                     min_cos=0.5)
+            got = cand[ok]
+            held[got] = True
+            if side == 0:
+                p.idx_start = np.union1d(p.idx_start, got)
+            else:
+                p.idx_end = np.union1d(p.idx_end, got)
 
 
 def explanation_cost(G: np.ndarray, parts: list[moving_parts.MovingPart], P: np.ndarray, moved_s: np.ndarray,
