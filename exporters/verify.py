@@ -43,14 +43,17 @@ def expected_link_poses(twin, meta: dict, state: str) -> dict[str, np.ndarray]:
     if state == "start":
         return start
     joint_of_child = {j.child: j for j in twin.joints}
-    out = {}
-    for part_id, link in meta["parts"].items():
-        M, cur = np.eye(4), part_id
-        while cur in joint_of_child:  # compose root-most motion last: X_end = M_root ... M_own X_start
-            M = joint_of_child[cur].motion() @ M
-            cur = joint_of_child[cur].parent
-        out[link] = M @ start[link]
-    return out
+    return {link: chain_motion(joint_of_child, part_id) @ start[link] for part_id, link in meta["parts"].items()}
+
+
+def chain_motion(joint_of_child: dict[str, Joint], part: str) -> np.ndarray:
+    """(4, 4) start -> end world motion of `part` through every joint above it (joint_of_child: child
+    part -> its joint); root-most motion last: X_end = M_root ... M_own X_start."""
+    M, cur = np.eye(4), part
+    while cur in joint_of_child:
+        M = joint_of_child[cur].motion() @ M
+        cur = joint_of_child[cur].parent
+    return M
 
 
 def mujoco_state(m, state: str):
@@ -170,14 +173,8 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
     gt_joints = [Joint.from_dict(jd) for jd in gt.get("joints", []) if jd.get("moving", True)]
     from_urdf = urdf_motions(gt_path.parent.parent, gt_joints)
     # a GT joint's child moves with its parent link's joints too (a screw: a turn on a slide's helper link)
-    gt_world = {}
     by_child = {g.child: g for g in gt_joints}
-    for g in gt_joints:
-        M, cur = g.motion(), g.parent
-        while cur in by_child:
-            M = by_child[cur].motion() @ M
-            cur = by_child[cur].parent
-        gt_world[g.name] = M
+    gt_world = {g.name: chain_motion(by_child, g.child) for g in gt_joints}
     # the asset's frame is the capture's world only without re-placement or scaling: check, else gt.json
     urdf_vs_json = {g.name: float(np.abs(from_urdf[g.name] - gt_world[g.name]).max()) for g in gt_joints
                     if g.name in from_urdf}

@@ -142,7 +142,8 @@ def match_joints(pred: list[Joint], gt: list[Joint]) -> tuple[list[tuple[int, in
 
 def _part_meshes(twin: Twin, twin_dir: Path) -> dict[str, trimesh.Trimesh]:
     """Part id -> mesh; a helper link without geometry (screw motion) has the mesh of the part on it."""
-    return {p.id: load_mesh(twin_dir / twin.geometry_part(p.id).mesh) for p in twin.parts}
+    meshes = {p.id: load_mesh(twin_dir / p.mesh) for p in twin.parts if p.mesh}
+    return {p.id: meshes[twin.geometry_part(p.id).id] for p in twin.parts}
 
 
 def _mean(values: list[float | None]) -> float | None:

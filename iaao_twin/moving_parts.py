@@ -56,17 +56,19 @@ def visibility_votes(points: np.ndarray, obs: StateImages, margin: float) -> tup
 
 
 def change_masks(points: np.ndarray, other_points: np.ndarray, other_obs: StateImages,
-                 T_other_from_this: np.ndarray, tau: float, margin: float, min_free: int = 2
-                 ) -> tuple[np.ndarray, np.ndarray]:
+                 T_other_from_this: np.ndarray, tau: float, margin: float, min_free: int = 2,
+                 near: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(moved (n,), hidden (n,)) bool: points of one state whose place is empty in the other state, and
     points with no point of the other state near them whose place no view of the other state saw (a lid
     that closed lies under where it was open).
 
     points : (n, 3) in this state's world. other_points : (m, 3) the other state's points in THIS world
     frame. T_other_from_this : (4, 4) maps this world into the other state's world (for its cameras).
+    near : (n,) bool, the points with a point of the other state within tau, when the caller has them.
     """
-    d, _ = cKDTree(other_points).query(points, distance_upper_bound=tau, workers=-1)
-    cand = np.flatnonzero(~np.isfinite(d))
+    if near is None:
+        near = np.isfinite(cKDTree(other_points).query(points, distance_upper_bound=tau, workers=-1)[0])
+    cand = np.flatnonzero(~near)
     moved = np.zeros(len(points), dtype=bool)
     hidden = np.zeros(len(points), dtype=bool)
     if len(cand) == 0:

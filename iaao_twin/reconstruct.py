@@ -289,15 +289,16 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
         # carving: moving_parts 14.7 -> 13.0 s)
         d, _ = cKDTree(transform_points(G, E.points)).query(S.points, distance_upper_bound=2.0 * voxel,
                                                             workers=-1)
-        turns.append((_travel(G, S.points[np.isfinite(d)], S.n), G))
+        near = np.isfinite(d)
+        turns.append((_travel(G, S.points[near], S.n), G, near))
     done: list[Explanation] = []
     n_turns = 0
     # the least-moving turns first: their explanations rule the others out soonest (179's chair: the
     # unturned base, then its 72-degree turn would have cost 100 s)
-    for floor_lb, G in sorted(turns, key=lambda x: x[0]):
+    for floor_lb, G, near in sorted(turns, key=lambda x: x[0]):
         if done and done[simplest(done, tie)].travel <= floor_lb:
             continue
-        Q, Qn, moved_s, moved_e, pools = _change(data, G, voxel)
+        Q, Qn, moved_s, moved_e, pools = _change(data, G, voxel, near_s=near)
         worked = False
         floors = [(_travel(G, S.points[~a], S.n), a, b, h) for a, b, h in pools]
         for floor, pool_s, pool_e, hidden in sorted(floors, key=lambda x: x[0]):
@@ -341,27 +342,23 @@ def _claim_moved(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, near: floa
     the pools leave out: 100952's misaligned rocker left 2,455 of its 13,003 moved start points so, median
     0.5 voxel from the end surface under its motion, and lost to two slid ends that explain less."""
     tau = 2.0 * voxel
-    for side, (X, Xn, Y, Yn, moved) in enumerate(((P, Pn, Q, Qn, moved_s), (Q, Qn, P, Pn, moved_e))):
+    for attr, X, Xn, Y, Yn, moved, inverse in (("idx_start", P, Pn, Q, Qn, moved_s, False),
+                                               ("idx_end", Q, Qn, P, Pn, moved_e, True)):
         held = np.zeros(len(X), bool)
         for p in parts:
-            held[p.idx_start if side == 0 else p.idx_end] = True
+            held[getattr(p, attr)] = True
         tree_y = cKDTree(Y)
         for p in parts:
-            own = p.idx_start if side == 0 else p.idx_end
-            free = np.flatnonzero(moved & ~held)
+            own, free = getattr(p, attr), np.flatnonzero(moved & ~held)
             if len(free) == 0 or len(own) == 0:
                 continue
             d, _ = cKDTree(X[own]).query(X[free], distance_upper_bound=near * voxel, workers=-1)
             cand = free[np.isfinite(d)]
-            T = p.T if side == 0 else np.linalg.inv(p.T)
+            T = np.linalg.inv(p.T) if inverse else p.T
             ok = part_motion.matched(transform_points(T, X[cand]), Xn[cand] @ T[:3, :3].T, tree_y, Yn, tau,
                                      min_cos=0.5)
-            got = cand[ok]
-            held[got] = True
-            if side == 0:
-                p.idx_start = np.union1d(p.idx_start, got)
-            else:
-                p.idx_end = np.union1d(p.idx_end, got)
+            held[cand[ok]] = True
+            setattr(p, attr, np.union1d(own, cand[ok]))
 
 
 def explanation_cost(G: np.ndarray, parts: list[moving_parts.MovingPart], P: np.ndarray, moved_s: np.ndarray,
@@ -389,16 +386,17 @@ def simplest(explanations: list[Explanation], tie: float = 0.01) -> int:
 
 
 def _change(data: dict[str, StateData], G: np.ndarray, voxel: float, one_sided: float = 0.1,
-            two_sided: float = 0.5):
+            two_sided: float = 0.5, near_s: np.ndarray | None = None):
     """Change detection under the global alignment G: (Q, Qn, moved_s (n,), moved_e (m,), pools), each pool
     (pool_s (n,), pool_e (m,), hidden) a choice of the points the moving parts are sought among; hidden:
-    the hidden points of both states are in it."""
+    the hidden points of both states are in it. near_s : (n,) bool, start points with an end point within
+    2 voxels, when already known."""
     S, E = data["start"].g, data["end"].g
     Q = transform_points(G, E.points)
     Qn = E.normals @ G[:3, :3].T
     tau, margin = 2.0 * voxel, 3.0 * voxel
     moved_s, hidden_s = moving_parts.change_masks(S.points, Q, data["end"].images, np.linalg.inv(G), tau,
-                                                  margin)
+                                                  margin, near=near_s)
     moved_e, hidden_e = moving_parts.change_masks(Q, S.points, data["start"].images, np.eye(4), tau, margin)
     n_s, n_e = np.count_nonzero(moved_s), np.count_nonzero(moved_e)
     # one-sided evidence: a lid that closed leaves its open place empty (moved at the start) but lies where

@@ -96,8 +96,9 @@ def load_twin(root: Path, check_meshes: bool = True) -> Twin:
             if end not in ids:
                 raise UserError(f"{root / 'twin.json'}: joint {j.name} has unknown {end_name} part {end!r}")
         joints.append(j)
+    parents = {j.parent for j in joints}
     for p in parts:
-        if not p.mesh and (p.is_base or not any(jd.get("parent") == p.id for jd in data.get("joints", []))):
+        if not p.mesh and (p.is_base or p.id not in parents):
             raise UserError(f"{root / 'twin.json'}: part {p.id} has no mesh; only a helper link that another "
                             "part hangs from may have none")
     if check_meshes:
