@@ -6,8 +6,16 @@ views integrate with their own camera poses; end-state views of part k integrate
 T_start_from_end[k] @ T_world_cam, which carries the end-state observation of the part back into the
 start-state world: the paper's state fusion, so what one state hides (an open drawer's inside) fills the
 start-state mesh. Meshes come out in the start-state world frame, with vertex colours, cleaned (degenerate
-and duplicate elements removed, small disconnected pieces dropped, simplified to at most `max_faces`
-faces), ready for convex decomposition.
+and duplicate elements removed, small disconnected pieces of moving parts dropped, simplified to at most
+`max_faces` faces), ready for convex decomposition.
+
+Small pieces: part 0 (the base, by reconstruct's convention) keeps every piece of `min_triangles` or more,
+because much of a body is seen only in pieces (the panels inside a cabinet, seen through an opened drawer).
+A moving part keeps only pieces of at least `keep_fraction` of its largest: its small pieces were mostly
+static surface labelled with it (patches of a cabinet's bottom panel that a door's turn about a vertical
+axis maps onto itself). Measured on the 17 PartNet-Mobility captures: keeping the base's pieces and using
+every view took the mean CD-s 4.00 -> 3.47, CD-m 3.48 -> 2.94, CD-w 3.72 -> 2.89; keeping the moving parts'
+pieces too made CD-m 5.9 (40147's door 0.11 -> 39).
 
 Speed: views are integrated on a strided grid of about `work_size` pixels and at most `max_views` views
 per state (evenly spaced) are used.
@@ -42,11 +50,13 @@ def import_open3d():
 @dataclass
 class PartMeshConfig:
     sdf_trunc_voxels: float = 2.0  # TSDF truncation, in voxels (4 merged thin panels seen from both sides)
-    max_views: int | None = 32  # per state, evenly spaced; None = all
+    max_views: int | None = None  # per state, evenly spaced; None = all (32 of 64 missed surfaces seen
+    # from few views: 12085's base CD 9.3 -> 2.5)
     work_size: int | None = 256  # integrate on a strided grid of about this many pixels; None = full
     depth_max_m: float = 20.0  # ignore depth beyond this
     min_part_pixels: int = 10  # a view contributes to a part only with this many of its pixels
-    keep_fraction: float = 0.1  # keep connected pieces with >= this fraction of the largest's triangles
+    keep_fraction: float = 0.1  # a moving part keeps pieces with >= this fraction of its largest's triangles
+    base_keep_fraction: float = 0.0  # ... and part 0, the base (see the module docstring)
     min_triangles: int = 20  # ... and at least this many triangles
     max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
 
@@ -86,7 +96,8 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
     t1 = time.perf_counter()
     meshes = {}
     for k in sorted(volumes):
-        m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size)
+        keep = cfg.base_keep_fraction if k == 0 else cfg.keep_fraction
+        m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size, keep)
         if m is not None:
             meshes[k] = m
     if timings is not None:
@@ -165,9 +176,9 @@ def _moved_camera(T_start_from_end: np.ndarray, T_world_cam_gl: np.ndarray) -> t
     return T, scale
 
 
-def _clean(mesh, cfg: PartMeshConfig, voxel_size: float):
+def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float):
     """open3d TriangleMesh (from a TSDF of voxel_size metres) -> cleaned trimesh.Trimesh (vertex colours
-    uint8), or None when empty."""
+    uint8; connected pieces under keep_fraction of the largest's triangles dropped), or None when empty."""
     import trimesh
 
     o3d = import_open3d()
@@ -180,7 +191,7 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float):
         return None
     cluster, n_tri, _ = mesh.cluster_connected_triangles()
     cluster, n_tri = np.asarray(cluster), np.asarray(n_tri)
-    keep = (n_tri >= cfg.keep_fraction * n_tri.max()) & (n_tri >= cfg.min_triangles)
+    keep = (n_tri >= keep_fraction * n_tri.max()) & (n_tri >= cfg.min_triangles)
     if not keep.any():
         return None
     mesh.remove_triangles_by_mask(~keep[cluster])

@@ -120,3 +120,25 @@ def test_meshes_above_max_faces_are_simplified_and_stay_accurate(tmp_path):
     for k, (box, _) in enumerate(boxes):
         assert len(full[k].faces) > 500 >= len(small[k].faces)
         assert np.mean(_dist_to(box, small[k].vertices)) < VOXEL
+
+
+def test_base_keeps_its_small_pieces_and_a_moving_part_drops_them(tmp_path):
+    """The base is often seen in pieces (panels inside a cabinet); a moving part's small pieces were mostly
+    static surface labelled with it, so only the base keeps pieces under keep_fraction of its largest."""
+    boxes = two_boxes()
+    chips = []
+    for centre in ((-0.25, -0.35, 0.02), (0.25, 0.45, 0.02)):  # a 4 cm cube beside each box, apart from it
+        c = trimesh.creation.box((0.04, 0.04, 0.04))
+        c.apply_translation(centre)
+        chips.append((c, (90, 90, 90)))
+    views = [render(boxes + chips, T) for T in ring_poses(8)]
+    cap = load_capture(write_capture(tmp_path, views, views))
+    part_of = np.array([0, 1, 0, 1, -1])  # scene mesh index -> part (-1: background, index -1)
+    labels = {"start": [part_of[v.ids] for v in views]}
+    meshes = fuse_part_meshes(cap, labels, {}, VOXEL)
+    on_chip = [_dist_to(c, meshes[k].vertices) < 1.5 * VOXEL for k, (c, _) in enumerate(chips)]
+    assert on_chip[0].sum() > 20  # the base kept its chip
+    assert not on_chip[1].any()  # the moving part dropped its
+    assert _covered(meshes[1], _face_samples(boxes[1][0], (0, 1, 0)), 1.5 * VOXEL) > 0.9
+    strict = fuse_part_meshes(cap, labels, {}, VOXEL, PartMeshConfig(base_keep_fraction=0.1))
+    assert not (_dist_to(chips[0][0], strict[0].vertices) < 1.5 * VOXEL).any()
