@@ -22,7 +22,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import gaussians as gs
-from . import global_align, joint_fit, kinematic_tree, moving_parts, part_labels, part_mesh, part_motion, summary_plot
+from . import (global_align, ground_cap, joint_fit, kinematic_tree, moving_parts, part_labels, part_mesh,
+               part_motion, summary_plot)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -236,7 +237,8 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     twin = Twin(parts=[], joints=joints, global_motion=G, timings=timer.timings, notes=notes)
     with atomic_output_dir(Path(cfg.out), cfg.overwrite) as tmp:
         with timer("part_mesh"):
-            parts = _write_meshes(tmp, cap, data, lab_s, lab_e, motions, G, voxel, part_names, joints, notes)
+            parts = _write_meshes(tmp, cap, data, lab_s, lab_e, motions, G, voxel, part_names, joints, notes,
+                                  close_bottom=cfg.gravity)
         twin.parts = parts
         with timer("write"):
             gs.save_ply(tmp / "gaussians_start.ply", S)
@@ -505,12 +507,25 @@ def _pixel_labels(sd: StateData, labels: np.ndarray) -> list[np.ndarray]:
 
 
 def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, lab_e, motions, G, voxel,
-                  names, joints, notes) -> list[Part]:
-    """parts/<id>.obj for every part (TSDF over both states via part_mesh; points -> Poisson otherwise)."""
+                  names, joints, notes, close_bottom: bool) -> list[Part]:
+    """parts/<id>.obj for every part (TSDF over both states via part_mesh; points -> Poisson otherwise);
+    with close_bottom (gravity), the base's unseen bottom is capped (ground_cap)."""
     (tmp / "parts").mkdir()
     T_se = {k: np.linalg.inv(motions[k]) @ G for k in range(len(motions))}
     pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
     meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel)
+    if close_bottom and 0 in meshes:
+        S, E = data["start"].g, data["end"].g
+        pts = np.concatenate([S.points[lab_s == 0], transform_points(T_se[0], E.points[lab_e == 0])])
+        rgb = (255 * np.concatenate([S.colors[lab_s == 0], E.colors[lab_e == 0]])).round().astype(np.uint8)
+        views = [(data["start"].images, np.eye(4)), (data["end"].images, np.linalg.inv(T_se[0]))]
+        bottom = ground_cap.ground_cap(pts, rgb, views, voxel)
+        if bottom is not None:
+            import trimesh
+
+            meshes[0] = trimesh.util.concatenate([meshes[0], bottom])
+            notes.append(f"base: its unseen bottom closed at the ground ({bottom.area:.3g} square units "
+                         "that no camera saw; --no-gravity leaves it open)")
     parts = []
     for k, name in enumerate(names):
         n_pts = int(np.sum(lab_s == k))
