@@ -24,7 +24,7 @@ import trimesh
 
 from .settings import ConvexSettings
 
-CACHE_VERSION = "5"
+CACHE_VERSION = "6"
 MAX_PIECES = 64  # more connected pieces than this: treated as a surface soup (voxel remesh)
 
 
@@ -112,14 +112,28 @@ def union_of_volumes(mesh: trimesh.Trimesh) -> trimesh.Trimesh | None:
     return out if out.is_watertight and out.is_volume else None
 
 
+def main_pieces(mesh: trimesh.Trimesh, fraction: float) -> trimesh.Trimesh:
+    """`mesh` without its connected pieces of fewer than `fraction` of the largest piece's faces."""
+    labels = trimesh.graph.connected_component_labels(mesh.face_adjacency, node_count=len(mesh.faces))
+    counts = np.bincount(labels)
+    keep = counts[labels] >= fraction * counts.max()
+    if keep.all():
+        return mesh
+    out = mesh.copy()
+    out.update_faces(keep)
+    out.remove_unreferenced_vertices()
+    return out
+
+
 def preprocess(mesh: trimesh.Trimesh, settings: ConvexSettings) -> trimesh.Trimesh:
     """One closed, small surface: kept as is when it already is one; an exact union of closed pieces;
-    otherwise a voxel remesh. Then simplified."""
+    otherwise a voxel remesh of its main pieces (min_piece_fraction). Then simplified."""
     merged = trimesh.Trimesh(mesh.vertices, mesh.faces, process=True)
     if merged.is_watertight and merged.is_volume and merged.body_count == 1:
         mesh = merged
     else:
-        mesh = union_of_volumes(mesh) or watertight_remesh(merged, settings.voxel_resolution, settings.seed)
+        mesh = union_of_volumes(mesh) or watertight_remesh(main_pieces(merged, settings.min_piece_fraction),
+                                                           settings.voxel_resolution, settings.seed)
     return simplify(mesh, settings.target_faces)
 
 

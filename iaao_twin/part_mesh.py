@@ -13,9 +13,10 @@ Small pieces: part 0 (the base, by reconstruct's convention) keeps every piece o
 because much of a body is seen only in pieces (the panels inside a cabinet, seen through an opened drawer).
 A moving part keeps only pieces of at least `keep_fraction` of its largest: its small pieces were mostly
 static surface labelled with it (patches of a cabinet's bottom panel that a door's turn about a vertical
-axis maps onto itself). Measured on the 17 PartNet-Mobility captures: keeping the base's pieces and using
-every view took the mean CD-s 4.00 -> 3.47, CD-m 3.48 -> 2.94, CD-w 3.72 -> 2.89; keeping the moving parts'
-pieces too made CD-m 5.9 (40147's door 0.11 -> 39).
+axis maps onto itself). Measured on the 17 PartNet-Mobility captures: keeping the base's pieces took the
+mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping the moving parts' pieces too made CD-m
+5.9 (40147's door 0.11 -> 39). Fusing all 64 views instead of 32 helped CD-m (2.94) but moved a drawer's
+collision hull 2 mm into 45940's body (verify's sweep failed): not done.
 
 Speed: views are integrated on a strided grid of about `work_size` pixels and at most `max_views` views
 per state (evenly spaced) are used.
@@ -50,8 +51,7 @@ def import_open3d():
 @dataclass
 class PartMeshConfig:
     sdf_trunc_voxels: float = 2.0  # TSDF truncation, in voxels (4 merged thin panels seen from both sides)
-    max_views: int | None = None  # per state, evenly spaced; None = all (32 of 64 missed surfaces seen
-    # from few views: 12085's base CD 9.3 -> 2.5)
+    max_views: int | None = 32  # per state, evenly spaced; None = all
     work_size: int | None = 256  # integrate on a strided grid of about this many pixels; None = full
     depth_max_m: float = 20.0  # ignore depth beyond this
     min_part_pixels: int = 10  # a view contributes to a part only with this many of its pixels
