@@ -16,8 +16,8 @@ class ConvexSettings:
     voxel_resolution: int = 40  # voxels along the longest side for the watertight remesh
     target_faces: int = 1000  # faces after simplification, before CoACD
     # an open surface's connected pieces under this fraction of its largest's faces are left out of the
-    # collision shape: a reconstructed base keeps small pieces (inner panels) that only add hulls, one of
-    # them inside 45940's drawer's path, and a 755-piece base took CoACD 324 s instead of 8
+    # collision shape: a reconstructed base keeps small pieces (inner panels) that only add hulls;
+    # a 755-piece base (12085) took CoACD 324 s instead of 13
     min_piece_fraction: float = 0.1
     max_hull_vertices: int = 64  # vertices per hull (MuJoCo collides faster with small hulls)
     # CoACD search effort, well below its defaults (resolution 2000, nodes 20, iterations 150, depth 3):

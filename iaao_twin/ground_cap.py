@@ -89,9 +89,8 @@ def _grid_mesh(ii, jj, nx, ny, lo, z, voxel, points, colors):
                       np.full(cx.size, z)], axis=1)
     mesh = trimesh.Trimesh(verts, faces, process=False)
     mesh.remove_unreferenced_vertices()
-    if colors is not None and len(colors) == len(points):
-        low = points[:, 2] < z + 3 * voxel
-        src = np.flatnonzero(low) if low.any() else np.arange(len(points))
+    if colors is not None:
+        src = np.flatnonzero(points[:, 2] < z + 3 * voxel)  # never empty: z is a low quantile of them
         _, i = cKDTree(points[src, :2]).query(mesh.vertices[:, :2])
         rgb = np.asarray(colors)[src[i]][:, :3].astype(np.uint8)
         mesh.visual.vertex_colors = np.concatenate([rgb, np.full((len(rgb), 1), 255, np.uint8)], 1)

@@ -515,9 +515,8 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
     meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel)
     if close_bottom and 0 in meshes:
-        S, E = data["start"].g, data["end"].g
-        pts = np.concatenate([S.points[lab_s == 0], transform_points(T_se[0], E.points[lab_e == 0])])
-        rgb = (255 * np.concatenate([S.colors[lab_s == 0], E.colors[lab_e == 0]])).round().astype(np.uint8)
+        pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
+        rgb = (255 * col).round().astype(np.uint8)
         views = [(data["start"].images, np.eye(4)), (data["end"].images, np.linalg.inv(T_se[0]))]
         bottom = ground_cap.ground_cap(pts, rgb, views, voxel)
         if bottom is not None:
@@ -544,15 +543,22 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     return parts
 
 
+def _part_points(data, lab_s, lab_e, k, T_se):
+    """Part k's Gaussians of both states in the start world (end ones carried back by T_se (4, 4)):
+    points (n, 3), normals (n, 3), colours (n, 3) in [0, 1]."""
+    S, E = data["start"].g, data["end"].g
+    pts = np.concatenate([S.points[lab_s == k], transform_points(T_se, E.points[lab_e == k])])
+    nrm = np.concatenate([S.normals[lab_s == k], E.normals[lab_e == k] @ T_se[:3, :3].T])
+    col = np.concatenate([S.colors[lab_s == k], E.colors[lab_e == k]])
+    return pts, nrm, col
+
+
 def _poisson_mesh(data, lab_s, lab_e, k, T_se, voxel):
     """A surface through part k's Gaussians of both states (end ones carried back), open3d Poisson."""
     import open3d as o3d
     import trimesh
 
-    S, E = data["start"].g, data["end"].g
-    pts = np.concatenate([S.points[lab_s == k], transform_points(T_se, E.points[lab_e == k])])
-    nrm = np.concatenate([S.normals[lab_s == k], E.normals[lab_e == k] @ T_se[:3, :3].T])
-    col = np.concatenate([S.colors[lab_s == k], E.colors[lab_e == k]])
+    pts, nrm, col = _part_points(data, lab_s, lab_e, k, T_se)
     pc = global_align.to_o3d(pts, nrm)
     pc.colors = o3d.utility.Vector3dVector(col)
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=8)
