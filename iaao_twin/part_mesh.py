@@ -11,11 +11,15 @@ and duplicate elements removed, small disconnected pieces of moving parts droppe
 
 Small pieces: part 0 (the base, by reconstruct's convention) keeps every piece of `min_triangles` or more,
 because much of a body is seen only in pieces (the panels inside a cabinet, seen through an opened drawer).
-A moving part keeps only pieces of at least `keep_fraction` of its largest: its small pieces were mostly
-static surface labelled with it (patches of a cabinet's bottom panel that a door's turn about a vertical
-axis maps onto itself). Measured on the 17 PartNet-Mobility captures: keeping the base's pieces took the
-mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping the moving parts' pieces too made CD-m
-5.9 (40147's door 0.11 -> 39). Fusing all 64 views instead of 32 helped CD-m (2.94) but moved a drawer's
+A moving part keeps pieces of at least `keep_fraction` of its largest, and smaller ones only where the end
+state saw their place empty (the part left it) and did not see through the place the part's motion took
+them to (`_vacated`): most of its small pieces were static surface labelled with it (patches of a
+cabinet's bottom panel that a door's turn about a vertical axis maps onto itself, panels inside a body
+seen past an open door), which the end state sees where it was or not at all, but some were the part's
+own (an oven door's window, recessed from its frame). Measured on the 17 PartNet-Mobility captures:
+keeping the base's pieces took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping
+every piece of the moving parts too made CD-m 5.9 (40147's door 0.11 -> 39); keeping the vacated ones
+took CD-m 3.48 -> 2.35 (101773's door 3.14 -> 0.35, 12085's drawer 35.2 -> 22.4). Fusing all 64 views instead of 32 helped CD-m (2.94) but moved a drawer's
 collision hull 2 mm into 45940's body (verify's sweep failed): not done.
 
 Speed: views are integrated on a strided grid of about `work_size` pixels and at most `max_views` views
@@ -58,13 +62,17 @@ class PartMeshConfig:
     keep_fraction: float = 0.1  # a moving part keeps pieces with >= this fraction of its largest's triangles
     base_keep_fraction: float = 0.0  # ... and part 0, the base (see the module docstring)
     min_triangles: int = 20  # ... and at least this many triangles
+    vacated_fraction: float = 0.5  # with end_images: a moving part's smaller piece is kept when this
+    # fraction of its vertices' places were seen empty in the end state (see fuse_part_meshes)
+    vacated_margin_voxels: float = 2.0  # depth tolerance of that test
     max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
 
 
 def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]],
                      T_start_from_end: dict[int, np.ndarray], voxel_size: float,
                      config: PartMeshConfig | None = None, progress: bool = False,
-                     timings: dict[str, float] | None = None, images: dict | None = None) -> dict:
+                     timings: dict[str, float] | None = None, images: dict | None = None,
+                     end_images=None) -> dict:
     """TSDF-fuse each labelled part over both states.
 
     pixel_labels : {"start": [(H, W) int per start frame], "end": [... per end frame]}, part index per
@@ -73,6 +81,12 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
         (rigid, or a similarity whose scale multiplies depth); parts missing here use start views only.
     voxel_size : metres.
     images : optional {"start": ..., "end": ...} views already in memory (see masks.ViewReader).
+    end_images : optional gaussians.StateImages of the end state. With them (and the base's
+        T_start_from_end[0]), a moving part also keeps those of its pieces under keep_fraction of its
+        largest whose places the end state saw empty and whose places moved with the part it did not:
+        the part left them, so they were the part's (101773's oven door window, recessed from its frame,
+        is such pieces). Static surface labelled with a part is seen where it was, or not at all (inside
+        a body behind a closed door). Without end_images such pieces are dropped.
     Returns {part: trimesh.Trimesh} in the start-state world frame, vertex colours set; parts that produce
     no surface are left out.
     """
@@ -97,7 +111,12 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
     meshes = {}
     for k in sorted(volumes):
         keep = cfg.base_keep_fraction if k == 0 else cfg.keep_fraction
-        m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size, keep)
+        vacated = None
+        if end_images is not None and k != 0 and 0 in T_start_from_end and k in T_start_from_end:
+            T_base, T_part = (np.linalg.inv(np.asarray(T_start_from_end[i], float)) for i in (0, k))
+            vacated = lambda x: _vacated(x, end_images, T_base, T_part,  # noqa: E731
+                                         cfg.vacated_margin_voxels * voxel_size)
+        m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size, keep, vacated)
         if m is not None:
             meshes[k] = m
     if timings is not None:
@@ -176,9 +195,24 @@ def _moved_camera(T_start_from_end: np.ndarray, T_world_cam_gl: np.ndarray) -> t
     return T, scale
 
 
-def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float):
+def _vacated(points: np.ndarray, obs, T_base: np.ndarray, T_part: np.ndarray, margin: float) -> np.ndarray:
+    """(n,) bool: start-world points of a part that the end state saw through where they were (carried
+    by the base's motion T_base (4, 4), end from start) and did not see through where the part took
+    them (T_part (4, 4)). "Saw through": more of its views saw through the place than saw surface there.
+    points : (n, 3) start world; obs : the end state's gaussians.StateImages."""
+    from .joints import transform_points
+    from .moving_parts import visibility_votes
+
+    free, occ = visibility_votes(transform_points(T_base, points), obs, margin)
+    free_moved, occ_moved = visibility_votes(transform_points(T_part, points), obs, margin)
+    return (free > occ) & ~(free_moved > occ_moved)
+
+
+def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, vacated=None):
     """open3d TriangleMesh (from a TSDF of voxel_size metres) -> cleaned trimesh.Trimesh (vertex colours
-    uint8; connected pieces under keep_fraction of the largest's triangles dropped), or None when empty."""
+    uint8), or None when empty. Connected pieces under keep_fraction of the largest's triangles are
+    dropped, except with vacated ((n, 3) points -> (n,) bool, see _vacated) those of which
+    vacated_fraction or more of the vertices are vacated."""
     import trimesh
 
     o3d = import_open3d()
@@ -191,7 +225,17 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float):
         return None
     cluster, n_tri, _ = mesh.cluster_connected_triangles()
     cluster, n_tri = np.asarray(cluster), np.asarray(n_tri)
-    keep = (n_tri >= keep_fraction * n_tri.max()) & (n_tri >= cfg.min_triangles)
+    main = n_tri >= keep_fraction * n_tri.max()
+    keep = n_tri >= cfg.min_triangles
+    small = keep & ~main
+    if vacated is not None and small.any():
+        tri = np.asarray(mesh.triangles)[small[cluster]]
+        used, inv = np.unique(tri, return_inverse=True)
+        flags = vacated(np.asarray(mesh.vertices)[used])[inv.reshape(tri.shape)].mean(1)
+        frac = np.bincount(cluster[small[cluster]], flags, minlength=len(n_tri)) / np.maximum(n_tri, 1)
+        keep &= main | (frac >= cfg.vacated_fraction)
+    else:
+        keep &= main
     if not keep.any():
         return None
     mesh.remove_triangles_by_mask(~keep[cluster])

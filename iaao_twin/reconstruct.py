@@ -513,7 +513,7 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     (tmp / "parts").mkdir()
     T_se = {k: np.linalg.inv(motions[k]) @ G for k in range(len(motions))}
     pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
-    meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel)
+    meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel, end_images=data["end"].images)
     if close_bottom and 0 in meshes:
         pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
         rgb = (255 * col).round().astype(np.uint8)

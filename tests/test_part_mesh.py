@@ -142,3 +142,41 @@ def test_base_keeps_its_small_pieces_and_a_moving_part_drops_them(tmp_path):
     assert _covered(meshes[1], _face_samples(boxes[1][0], (0, 1, 0)), 1.5 * VOXEL) > 0.9
     strict = fuse_part_meshes(cap, labels, {}, VOXEL, PartMeshConfig(base_keep_fraction=0.1))
     assert not (_dist_to(chips[0][0], strict[0].vertices) < 1.5 * VOXEL).any()
+
+
+def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
+    """A moving part's small piece is kept when the end state saw its place empty and not its place moved
+    with the part (a door's window, recessed from its frame); static surface labelled with the part (seen
+    where it was in the end state) is dropped."""
+    from iaao_twin.gaussians import StateImages
+
+    M = np.eye(4)
+    M[:3, 3] = (0.0, 0.35, 0.0)  # the blue box and its chip slide 35 cm along y in the end state
+
+    def scene(motion):
+        boxes = two_boxes(motion)
+        rider = trimesh.creation.box((0.05, 0.05, 0.05))  # rides with the blue box, 3 cm off its +x side
+        rider.apply_translation((0.43, 0.05, 0.3))
+        if motion is not None:
+            rider.apply_transform(motion)
+        still = trimesh.creation.box((0.05, 0.05, 0.05))  # static, but labelled with the blue box
+        still.apply_translation((-0.25, -0.35, 0.025))
+        return boxes + [(rider, (40, 60, 200)), (still, (90, 90, 90))]
+
+    poses = ring_poses(8)
+    start = [render(scene(None), T) for T in poses]
+    end = [render(scene(M), T) for T in poses]
+    cap = load_capture(write_capture(tmp_path, start, end))
+    part_of = np.array([0, 1, 1, 1, -1])  # scene mesh index -> part (-1: background, index -1)
+    labels = {"start": [part_of[v.ids] for v in start], "end": [part_of[v.ids] for v in end]}
+    T_se = {0: np.eye(4), 1: np.linalg.inv(M)}
+    end_images = StateImages(depth_m=np.stack([v.depth_m for v in end]), mask=np.stack([v.ids >= 0 for v in end]),
+                             rgb=np.stack([v.rgb for v in end]), K_cv=cap.end.K_cv,
+                             T_world_cam_gl=np.stack([v.T_world_cam_gl for v in end]))
+    rider, still = scene(None)[2][0], scene(None)[3][0]
+    with_test = fuse_part_meshes(cap, labels, T_se, VOXEL, end_images=end_images)[1]
+    without = fuse_part_meshes(cap, labels, T_se, VOXEL)[1]
+    assert (_dist_to(rider, with_test.vertices) < 1.5 * VOXEL).sum() > 20
+    assert not (_dist_to(still, with_test.vertices) < 1.5 * VOXEL).any()
+    assert not (_dist_to(rider, without.vertices) < 1.5 * VOXEL).any()
+    assert _covered(with_test, _face_samples(two_boxes()[1][0], (0, -1, 0)), 1.5 * VOXEL) > 0.9
