@@ -334,6 +334,7 @@ def _explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, mi
         parts = [p for p in parts if np.count_nonzero(moved_s[p.idx_start]) >= min_points
                  and np.count_nonzero(moved_e[p.idx_end]) >= min_points]
         _claim_moved(parts, S.points, S.normals, Q, Qn, moved_s, moved_e, voxel)
+    _shortest_slides(parts, S.points, S.normals, Q, Qn, moved_s, moved_e, voxel, seed=cfg.seed)
     return Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e), hidden=hidden)
 
 
@@ -361,6 +362,65 @@ def _claim_moved(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, near: floa
                                      min_cos=0.5)
             held[cand[ok]] = True
             setattr(p, attr, np.union1d(own, cand[ok]))
+
+
+def _shortest_slides(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, gain: float = 1.2,
+                     uniform: float = 0.9, max_points: int = 2000, seed: int = 0) -> None:
+    """Try every shorter slide along the same way for each part whose moved start points all travel about
+    the same way (|mean displacement| >= `uniform` x mean |displacement|), scored by how many moved points
+    clustered with the part's own land on the other state's surface, anywhere (moved or not, normals
+    agreeing). A cap that rises shows moved bands at the bottom of its side at the start and at the top at
+    the end, and the bands pair at the cap's height plus its rise (3763: 0.281 for a 0.056 rise); that
+    explains the bands but not the cap's top, which the true rise explains as well as the bands (they land
+    on side wall seen in both states). The best shorter slide replaces the part's motion when it explains
+    `gain` times as many points; a drawer's best is its own slide (12085, 20411: within a voxel, scoring
+    within 0.4 %)."""
+    tau = 2.0 * voxel
+    idx_s, idx_e = np.flatnonzero(moved_s), np.flatnonzero(moved_e)
+    lab_s = lab_e = trees = None
+    rng = np.random.default_rng(seed)
+    for p in parts:
+        X = P[p.idx_start]
+        D = transform_points(p.T, X) - X
+        m = D.mean(0)
+        L = float(np.linalg.norm(m))
+        if L < 4 * voxel or L < uniform * float(np.linalg.norm(D, axis=1).mean()):
+            continue
+        if lab_s is None:
+            lab_s, lab_e = moving_parts.dbscan(P[idx_s], 2.5 * voxel), moving_parts.dbscan(Q[idx_e], 2.5 * voxel)
+            trees = cKDTree(P), cKDTree(Q)
+
+        def grow(own, idx, lab):
+            mine = np.isin(idx, own) & (lab >= 0)
+            return np.union1d(own, idx[np.isin(lab, np.unique(lab[mine])) & (lab >= 0)])
+
+        A, B = grow(p.idx_start, idx_s, lab_s), grow(p.idx_end, idx_e, lab_e)
+        a = m / L
+
+        def moved_by(s: float, A, B):
+            T = np.eye(4)
+            T[:3, 3] = (s - L) * a
+            T = T @ p.T
+            Ti = np.linalg.inv(T)
+            return T, (part_motion.matched(transform_points(T, P[A]), Pn[A] @ T[:3, :3].T, trees[1], Qn, tau, 0.5),
+                       part_motion.matched(transform_points(Ti, Q[B]), Qn[B] @ Ti[:3, :3].T, trees[0], Pn, tau, 0.5))
+
+        a_sub, b_sub = moving_parts._subsample(A, max_points, rng), moving_parts._subsample(B, max_points, rng)
+        slides = np.arange(2 * voxel, L - 2 * voxel, voxel)
+        if len(slides) == 0:
+            continue
+        scores = [sum(int(x.sum()) for x in moved_by(s, a_sub, b_sub)[1]) for s in slides]
+        now = sum(int(x.sum()) for x in moved_by(L, a_sub, b_sub)[1])
+        if max(scores) > gain * now:
+            # the middle of the best plateau: every slide within tau of the true one matches about as well
+            k = lo = hi = int(np.argmax(scores))
+            while lo > 0 and scores[lo - 1] >= 0.98 * scores[k]:
+                lo -= 1
+            while hi < len(scores) - 1 and scores[hi + 1] >= 0.98 * scores[k]:
+                hi += 1
+            T, (ms, me) = moved_by(float(slides[lo:hi + 1].mean()), A, B)
+            p.T, p.idx_start, p.idx_end = T, A[ms], B[me]
+            p.score = int(ms.sum() + me.sum())
 
 
 def explanation_cost(G: np.ndarray, parts: list[moving_parts.MovingPart], P: np.ndarray, moved_s: np.ndarray,
