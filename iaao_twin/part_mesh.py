@@ -19,8 +19,9 @@ seen past an open door), which the end state sees where it was or not at all, bu
 own (an oven door's window, recessed from its frame). Measured on the 17 PartNet-Mobility captures:
 keeping the base's pieces took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping
 every piece of the moving parts too made CD-m 5.9 (40147's door 0.11 -> 39); keeping the vacated ones
-took CD-m 3.48 -> 2.35 (101773's door 3.14 -> 0.35, 12085's drawer 35.2 -> 22.4). Fusing all 64 views instead of 32 helped CD-m (2.94) but moved a drawer's
-collision hull 2 mm into 45940's body (verify's sweep failed): not done.
+took CD-m 3.48 -> 2.35 (101773's door 3.14 -> 0.35, 12085's drawer 35.2 -> 22.4). Fusing all 64 views
+instead of 32 helped CD-m (2.94) but moved 45940's door 3 mm up, and its hulls jammed on the open drawer
+above it (verify's sweep failed): not done.
 
 Speed: views are integrated on a strided grid of about `work_size` pixels and at most `max_views` views
 per state (evenly spaced) are used.
@@ -63,7 +64,7 @@ class PartMeshConfig:
     base_keep_fraction: float = 0.0  # ... and part 0, the base (see the module docstring)
     min_triangles: int = 20  # ... and at least this many triangles
     vacated_fraction: float = 0.5  # with end_images: a moving part's smaller piece is kept when this
-    # fraction of its vertices' places were seen empty in the end state (see fuse_part_meshes)
+    # fraction of its triangles' corners were vacated (see fuse_part_meshes, _vacated)
     vacated_margin_voxels: float = 2.0  # depth tolerance of that test
     max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
 
@@ -212,7 +213,7 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
     """open3d TriangleMesh (from a TSDF of voxel_size metres) -> cleaned trimesh.Trimesh (vertex colours
     uint8), or None when empty. Connected pieces under keep_fraction of the largest's triangles are
     dropped, except with vacated ((n, 3) points -> (n,) bool, see _vacated) those of which
-    vacated_fraction or more of the vertices are vacated."""
+    vacated_fraction or more of the triangles' corners are vacated."""
     import trimesh
 
     o3d = import_open3d()
