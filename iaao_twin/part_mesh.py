@@ -63,7 +63,7 @@ class PartMeshConfig:
     keep_fraction: float = 0.1  # a moving part keeps pieces with >= this fraction of its largest's triangles
     base_keep_fraction: float = 0.0  # ... and part 0, the base (see the module docstring)
     min_triangles: int = 20  # ... and at least this many triangles
-    vacated_fraction: float = 0.5  # with end_images: a moving part's smaller piece is kept when this
+    vacated_fraction: float = 0.5  # with state_images: a moving part's smaller piece is kept when this
     # fraction of its triangles' corners were vacated (see fuse_part_meshes, _vacated)
     vacated_margin_voxels: float = 2.0  # depth tolerance of that test
     max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
@@ -73,7 +73,7 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
                      T_start_from_end: dict[int, np.ndarray], voxel_size: float,
                      config: PartMeshConfig | None = None, progress: bool = False,
                      timings: dict[str, float] | None = None, images: dict | None = None,
-                     end_images=None) -> dict:
+                     state_images: dict | None = None) -> dict:
     """TSDF-fuse each labelled part over both states.
 
     pixel_labels : {"start": [(H, W) int per start frame], "end": [... per end frame]}, part index per
@@ -82,12 +82,15 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
         (rigid, or a similarity whose scale multiplies depth); parts missing here use start views only.
     voxel_size : metres.
     images : optional {"start": ..., "end": ...} views already in memory (see masks.ViewReader).
-    end_images : optional gaussians.StateImages of the end state. With them (and the base's
+    state_images : optional {"start": ..., "end": ...} gaussians.StateImages. With them (and the base's
         T_start_from_end[0]), a moving part also keeps those of its pieces under keep_fraction of its
-        largest whose places the end state saw empty and whose places moved with the part it did not:
-        the part left them, so they were the part's (101773's oven door window, recessed from its frame,
-        is such pieces). Static surface labelled with a part is seen where it was, or not at all (inside
-        a body behind a closed door). Without end_images such pieces are dropped.
+        largest that the start state saw where they are, whose places the end state saw empty, and whose
+        places moved with the part it did not: the part left them, so they were the part's (101773's
+        oven door window, recessed from its frame, is such pieces). Static surface labelled with a part
+        is seen where it was, or not at all (inside a body behind a closed door); pieces that only end
+        views carried back rest on the end state's labels alone (the demo cabinet's open door, labelled
+        drawer in a few end views, became a piece inside the body). Without state_images such pieces are
+        dropped.
     Returns {part: trimesh.Trimesh} in the start-state world frame, vertex colours set; parts that produce
     no surface are left out.
     """
@@ -113,9 +116,9 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
     for k in sorted(volumes):
         keep = cfg.base_keep_fraction if k == 0 else cfg.keep_fraction
         vacated = None
-        if end_images is not None and k != 0 and 0 in T_start_from_end and k in T_start_from_end:
+        if state_images is not None and k != 0 and 0 in T_start_from_end and k in T_start_from_end:
             T_base, T_part = (np.linalg.inv(np.asarray(T_start_from_end[i], float)) for i in (0, k))
-            vacated = lambda x: _vacated(x, end_images, T_base, T_part,  # noqa: E731
+            vacated = lambda x: _vacated(x, state_images, T_base, T_part,  # noqa: E731
                                          cfg.vacated_margin_voxels * voxel_size)
         m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size, keep, vacated)
         if m is not None:
@@ -196,17 +199,20 @@ def _moved_camera(T_start_from_end: np.ndarray, T_world_cam_gl: np.ndarray) -> t
     return T, scale
 
 
-def _vacated(points: np.ndarray, obs, T_base: np.ndarray, T_part: np.ndarray, margin: float) -> np.ndarray:
-    """(n,) bool: start-world points of a part that the end state saw through where they were (carried
-    by the base's motion T_base (4, 4), end from start) and did not see through where the part took
-    them (T_part (4, 4)). "Saw through": more of its views saw through the place than saw surface there.
-    points : (n, 3) start world; obs : the end state's gaussians.StateImages."""
+def _vacated(points: np.ndarray, images: dict, T_base: np.ndarray, T_part: np.ndarray,
+             margin: float) -> np.ndarray:
+    """(n,) bool: start-world points of a part that some start view saw as surface, that the end state
+    saw through where they were (carried by the base's motion T_base (4, 4), end from start), and that it
+    did not see through where the part took them (T_part (4, 4)). "Saw through": more of its views saw
+    through the place than saw surface there. points : (n, 3) start world; images : {"start": ...,
+    "end": ...} gaussians.StateImages."""
     from .joints import transform_points
     from .moving_parts import visibility_votes
 
-    free, occ = visibility_votes(transform_points(T_base, points), obs, margin)
-    free_moved, occ_moved = visibility_votes(transform_points(T_part, points), obs, margin)
-    return (free > occ) & ~(free_moved > occ_moved)
+    seen = visibility_votes(points, images["start"], margin)[1] > 0
+    free, occ = visibility_votes(transform_points(T_base, points), images["end"], margin)
+    free_moved, occ_moved = visibility_votes(transform_points(T_part, points), images["end"], margin)
+    return seen & (free > occ) & ~(free_moved > occ_moved)
 
 
 def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, vacated=None):

@@ -573,7 +573,8 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     (tmp / "parts").mkdir()
     T_se = {k: np.linalg.inv(motions[k]) @ G for k in range(len(motions))}
     pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
-    meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel, end_images=data["end"].images)
+    meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel,
+                                        state_images={name: d.images for name, d in data.items()})
     if close_bottom and 0 in meshes:
         pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
         rgb = (255 * col).round().astype(np.uint8)

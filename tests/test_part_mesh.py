@@ -145,9 +145,10 @@ def test_base_keeps_its_small_pieces_and_a_moving_part_drops_them(tmp_path):
 
 
 def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
-    """A moving part's small piece is kept when the end state saw its place empty and not its place moved
-    with the part (a door's window, recessed from its frame); static surface labelled with the part (seen
-    where it was in the end state) is dropped."""
+    """A moving part's small piece is kept when the start state saw it, the end state saw its place empty
+    and not its place moved with the part (a door's window, recessed from its frame); static surface
+    labelled with the part (seen where it was in the end state) and a piece only end views carried back
+    (a label error at the end) are dropped."""
     from iaao_twin.gaussians import StateImages
 
     M = np.eye(4)
@@ -161,22 +162,31 @@ def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
             rider.apply_transform(motion)
         still = trimesh.creation.box((0.05, 0.05, 0.05))  # static, but labelled with the blue box
         still.apply_translation((-0.25, -0.35, 0.025))
-        return boxes + [(rider, (40, 60, 200)), (still, (90, 90, 90))]
+        out = boxes + [(rider, (40, 60, 200)), (still, (90, 90, 90))]
+        if motion is not None:  # seen at the end only, labelled with the blue box (a label error there)
+            ghost = trimesh.creation.box((0.05, 0.05, 0.05))
+            ghost.apply_translation((0.25, -0.35, 0.025))
+            out.append((ghost, (90, 90, 90)))
+        return out
 
     poses = ring_poses(8)
     start = [render(scene(None), T) for T in poses]
     end = [render(scene(M), T) for T in poses]
     cap = load_capture(write_capture(tmp_path, start, end))
-    part_of = np.array([0, 1, 1, 1, -1])  # scene mesh index -> part (-1: background, index -1)
+    part_of = np.array([0, 1, 1, 1, 1, -1])  # scene mesh index -> part (-1: background, index -1)
     labels = {"start": [part_of[v.ids] for v in start], "end": [part_of[v.ids] for v in end]}
     T_se = {0: np.eye(4), 1: np.linalg.inv(M)}
-    end_images = StateImages(depth_m=np.stack([v.depth_m for v in end]), mask=np.stack([v.ids >= 0 for v in end]),
-                             rgb=np.stack([v.rgb for v in end]), K_cv=cap.end.K_cv,
-                             T_world_cam_gl=np.stack([v.T_world_cam_gl for v in end]))
+    ghost = scene(M)[4][0].copy()
+    ghost.apply_transform(T_se[1])  # where the end views of part 1 carry it back
+    images = {name: StateImages(depth_m=np.stack([v.depth_m for v in views]),
+                                mask=np.stack([v.ids >= 0 for v in views]), rgb=np.stack([v.rgb for v in views]),
+                                K_cv=cap.end.K_cv, T_world_cam_gl=np.stack([v.T_world_cam_gl for v in views]))
+              for name, views in (("start", start), ("end", end))}
     rider, still = scene(None)[2][0], scene(None)[3][0]
-    with_test = fuse_part_meshes(cap, labels, T_se, VOXEL, end_images=end_images)[1]
+    with_test = fuse_part_meshes(cap, labels, T_se, VOXEL, state_images=images)[1]
     without = fuse_part_meshes(cap, labels, T_se, VOXEL)[1]
     assert (_dist_to(rider, with_test.vertices) < 1.5 * VOXEL).sum() > 20
     assert not (_dist_to(still, with_test.vertices) < 1.5 * VOXEL).any()
+    assert not (_dist_to(ghost, with_test.vertices) < 1.5 * VOXEL).any()  # the start never saw it
     assert not (_dist_to(rider, without.vertices) < 1.5 * VOXEL).any()
     assert _covered(with_test, _face_samples(two_boxes()[1][0], (0, -1, 0)), 1.5 * VOXEL) > 0.9
