@@ -11,12 +11,13 @@ and duplicate elements removed, small disconnected pieces of moving parts droppe
 
 Small pieces: part 0 (the base, by reconstruct's convention) keeps every piece of `min_triangles` or more,
 because much of a body is seen only in pieces (the panels inside a cabinet, seen through an opened drawer).
-A moving part keeps pieces of at least `keep_fraction` of its largest, and smaller ones only where the end
-state saw their place empty (the part left it) and did not see through the place the part's motion took
-them to (`_vacated`): most of its small pieces were static surface labelled with it (patches of a
-cabinet's bottom panel that a door's turn about a vertical axis maps onto itself, panels inside a body
-seen past an open door), which the end state sees where it was or not at all, but some were the part's
-own (an oven door's window, recessed from its frame). Measured on the 17 PartNet-Mobility captures:
+A moving part keeps pieces of at least `keep_fraction` of its largest, and smaller ones only where the start
+state saw them, the end state saw their place empty (the part left it) and did not see through the place
+the part's motion took them to (`_vacated`): most of its small pieces were static surface labelled with it
+(patches of a cabinet's bottom panel that a door's turn about a vertical axis maps onto itself, panels
+inside a body seen past an open door), which the end state sees where it was or not at all, or surface
+only end views carried back on a wrong end label, but some were the part's own (an oven door's window,
+recessed from its frame). Measured on the 17 PartNet-Mobility captures:
 keeping the base's pieces took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping
 every piece of the moving parts too made CD-m 5.9 (40147's door 0.11 -> 39); keeping the vacated ones
 took CD-m 3.48 -> 2.35 (101773's door 3.14 -> 0.35, 12085's drawer 35.2 -> 22.4). Fusing all 64 views
