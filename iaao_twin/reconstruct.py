@@ -379,6 +379,12 @@ def _shortest_slides(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, gain: 
     idx_s, idx_e = np.flatnonzero(moved_s), np.flatnonzero(moved_e)
     lab_s = lab_e = trees = None
     rng = np.random.default_rng(seed)
+
+    def grow(own, idx, lab):
+        """own's indices and those of the moved points (idx, cluster labels lab) in own's clusters."""
+        mine = np.isin(idx, own) & (lab >= 0)
+        return np.union1d(own, idx[np.isin(lab, np.unique(lab[mine])) & (lab >= 0)])
+
     for p in parts:
         X = P[p.idx_start]
         D = transform_points(p.T, X) - X
@@ -389,28 +395,32 @@ def _shortest_slides(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, gain: 
         if lab_s is None:
             lab_s, lab_e = moving_parts.dbscan(P[idx_s], 2.5 * voxel), moving_parts.dbscan(Q[idx_e], 2.5 * voxel)
             trees = cKDTree(P), cKDTree(Q)
-
-        def grow(own, idx, lab):
-            mine = np.isin(idx, own) & (lab >= 0)
-            return np.union1d(own, idx[np.isin(lab, np.unique(lab[mine])) & (lab >= 0)])
-
         A, B = grow(p.idx_start, idx_s, lab_s), grow(p.idx_end, idx_e, lab_e)
         a = m / L
 
-        def moved_by(s: float, A, B):
+        def moved_by(s: float, on_s: np.ndarray, on_e: np.ndarray):
+            """The part's motion slid to s along a, and which of the start points on_s / end points on_e it
+            lands on the other state's surface."""
             T = np.eye(4)
             T[:3, 3] = (s - L) * a
             T = T @ p.T
             Ti = np.linalg.inv(T)
-            return T, (part_motion.matched(transform_points(T, P[A]), Pn[A] @ T[:3, :3].T, trees[1], Qn, tau, 0.5),
-                       part_motion.matched(transform_points(Ti, Q[B]), Qn[B] @ Ti[:3, :3].T, trees[0], Pn, tau, 0.5))
+            return T, (part_motion.matched(transform_points(T, P[on_s]), Pn[on_s] @ T[:3, :3].T, trees[1], Qn,
+                                           tau, 0.5),
+                       part_motion.matched(transform_points(Ti, Q[on_e]), Qn[on_e] @ Ti[:3, :3].T, trees[0], Pn,
+                                           tau, 0.5))
 
         a_sub, b_sub = moving_parts._subsample(A, max_points, rng), moving_parts._subsample(B, max_points, rng)
+
+        def score(s: float) -> int:
+            ms, me = moved_by(s, a_sub, b_sub)[1]
+            return int(ms.sum() + me.sum())
+
         slides = np.arange(2 * voxel, L - 2 * voxel, voxel)
         if len(slides) == 0:
             continue
-        scores = [sum(int(x.sum()) for x in moved_by(s, a_sub, b_sub)[1]) for s in slides]
-        now = sum(int(x.sum()) for x in moved_by(L, a_sub, b_sub)[1])
+        scores = [score(s) for s in slides]
+        now = score(L)
         if max(scores) > gain * now:
             # the middle of the best plateau: every slide within tau of the true one matches about as well
             k = lo = hi = int(np.argmax(scores))
