@@ -23,7 +23,7 @@ from scipy.spatial import cKDTree
 
 from . import gaussians as gs
 from . import (global_align, ground_cap, joint_fit, kinematic_tree, moving_parts, part_labels, part_mesh,
-               part_motion, summary_plot)
+               part_motion, slide_walls, summary_plot)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -585,6 +585,7 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
     meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel,
                                         state_images={name: d.images for name, d in data.items()})
+    _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes)
     if close_bottom and 0 in meshes:
         pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
         rgb = (255 * col).round().astype(np.uint8)
@@ -612,6 +613,30 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
         if j.child not in names:
             parts.append(Part(id=j.child, label="slider", mesh="", is_base=False))
     return parts
+
+
+def _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes) -> None:
+    """Add to each sliding part's mesh the walls it hid inside the body (slide_walls), in place."""
+    base_pts = base_nrm = None
+    for j in joints:
+        if j.type != "prismatic" or j.parent != names[0] or j.child not in names:
+            continue
+        k = names.index(j.child)
+        if k not in meshes:
+            continue
+        if base_pts is None:
+            base_pts, base_nrm, _ = _part_points(data, lab_s, lab_e, 0, T_se[0])
+        views = [slide_walls.StateView(data["start"].images, pixel_labels["start"], np.eye(4), 0.0),
+                 slide_walls.StateView(data["end"].images, pixel_labels["end"], np.linalg.inv(T_se[k]),
+                                       j.value_end - j.value_start)]
+        sw = slide_walls.slide_walls(meshes[k], k, j.direction, base_pts, base_nrm, views, voxel)
+        if sw is None:
+            continue
+        import trimesh
+
+        meshes[k] = trimesh.util.concatenate([meshes[k], sw.mesh])
+        notes.append(f"{j.child}: its walls continued {sw.length:.3g} units into the body along its slide "
+                     f"({sw.n_columns} columns no camera saw; see slide_walls)")
 
 
 def _part_points(data, lab_s, lab_e, k, T_se):

@@ -77,8 +77,8 @@ def render(boxes, T_world_cam_gl, K_cv=K, w=W, h=H) -> View:
     return View(rgb, np.where(ok, t, 0).astype(np.float32), ids, T_world_cam_gl)
 
 
-def write_capture(root: Path, views_start: list[View], views_end: list[View]) -> Path:
-    """A DESIGN.md capture folder from rendered views (masks = any box)."""
+def write_capture(root: Path, views_start: list[View], views_end: list[View], K_cv=K, w=W, h=H) -> Path:
+    """A DESIGN.md capture folder from rendered views (masks = any box), rendered with K_cv at w x h."""
     from PIL import Image
 
     for name, views in (("start", views_start), ("end", views_end)):
@@ -89,7 +89,7 @@ def write_capture(root: Path, views_start: list[View], views_end: list[View]) ->
             Image.fromarray(vw.rgb).save(d / "rgb" / f"{i:04d}.png")
             save_depth_png(d / "depth" / f"{i:04d}.png", vw.depth_m)
             Image.fromarray(((vw.ids >= 0) * 255).astype(np.uint8)).save(d / "mask" / f"{i:04d}.png")
-        save_transforms(d, W, H, K, [vw.T_world_cam_gl for vw in views])
+        save_transforms(d, w, h, K_cv, [vw.T_world_cam_gl for vw in views])
     return root
 
 

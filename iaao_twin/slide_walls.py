@@ -1,0 +1,285 @@
+"""Continue a sliding part's walls into the body, where no camera saw them (pipeline stage 9, after TSDF).
+
+A drawer that opens a little shows its front and the first centimetres of its sides and bottom; the rest
+stays inside the body in both states and no camera sees it, so its TSDF mesh ends where the body's front
+hid it (the built-in storage's drawers opened 13 and 22 cm: CD-m 75 and 48, nearly all of it missing
+surface, while the one opened 30 cm, whose back the cameras saw from above, has 0.21).
+
+A prismatic part's hidden surface can only run on along its slide. The part's surface is binned on a
+voxel grid across the slide; in each cell its rearmost sample is where that line of surface was last seen.
+A cell is continued when that end is a wall along the slide that vanished behind the base: of the views
+of the more open state that saw the end, more saw the place just behind it covered by base pixels than by
+the part's own (behind a drawer's back, seen from above, the part covers itself). From each such end a
+column is marched backwards, a voxel at a time, and stops where
+- a view of either state saw through the place (the column placed as the part was in that state);
+- a base surface across the slide lies there with the part at its most closed: it cannot pass through
+  the body (the inside of the body's back panel, a lid's pot);
+- one of the part's own panels across the slide is there (its back, seen from above).
+The walls end together: at the part's own rearmost panel across them when it lies behind their seen ends,
+else at the median of the columns' ends; a panel over the hull of the continued cells closes them there
+where no view saw through it. Nothing is added when fewer than `min_columns` of the vanished ends run
+`min_length_voxels` or more (a lid lifted off its pot: its rim ends in plain sight, above the pot). The
+continuation is the surface of those columns (a voxel surface in the slide's frame), added to the part's
+mesh; the twin's notes say how far it reaches. Where a drawer was never seen at its most closed, its
+length is not known: the walls run to the body's back (the storage's middle drawer: 7 cm longer than it).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import ConvexHull, cKDTree
+
+from .gaussians import StateImages
+from .joints import transform_points
+from .moving_parts import visibility_votes
+
+
+@dataclass
+class SlideWallsConfig:
+    behind_voxels: float = 2.0  # a wall's end vanished when the place this far behind it was hidden by the base
+    margin_voxels: float = 2.0  # depth tolerance of the see-through test
+    min_free: int = 2  # views that must see through a place to stop a column there
+    stop_cos: float = 0.7  # a base point whose normal is this close to the slide is a surface across it
+    stop_radius_voxels: float = 1.5  # ... and stops a column passing this close
+    own_skip_voxels: int = 3  # the part's own panels across the slide stop a column from this step on
+    min_length_voxels: int = 4  # shorter continuations are not added
+    min_columns: float = 0.25  # this fraction of the vanished ends must reach that length
+    samples_per_voxel_area: float = 4.0  # surface samples of the part per voxel area (its cross-section)
+
+
+@dataclass
+class StateView:
+    """One state as slide_walls sees it."""
+    images: StateImages
+    labels: list  # per view (H, W) int part index per pixel, -1 = none
+    T_obs_from_start: np.ndarray  # (4, 4) start world -> this state's world, for the PART's points
+    offset: float  # the part's displacement along the slide in this state, relative to the start
+
+
+@dataclass
+class SlideWalls:
+    mesh: object  # trimesh.Trimesh, start world
+    length: float  # how far the walls were continued behind their rearmost seen end (metres)
+    n_columns: int  # cross-section cells continued
+
+
+def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray, base_normals: np.ndarray,
+                views: list[StateView], voxel: float, config: SlideWallsConfig | None = None,
+                seed: int = 0) -> SlideWalls | None:
+    """The hidden continuation of a sliding part's walls, or None when nothing was hidden behind it.
+
+    mesh : trimesh.Trimesh, part `part`'s TSDF mesh in the start world (the base is part 0).
+    direction : (3,) the slide's direction in the start world.
+    base_points, base_normals : (n, 3) the base's points and unit normals in the start world.
+    views : each state's images, pixel labels, map from the start world and the part's offset there.
+    voxel : cell size (metres).
+    """
+    cfg = config or SlideWallsConfig()
+    d = np.asarray(direction, dtype=np.float64)
+    d /= np.linalg.norm(d)
+    B, Bn = np.asarray(base_points, np.float64), np.asarray(base_normals, np.float64)
+    if len(B) < 10 or len(mesh.faces) == 0 or len(views) == 0:
+        return None
+    n_samples = int(np.clip(cfg.samples_per_voxel_area * mesh.area / voxel**2, 2000, 400_000))
+    X, face = _sample(mesh, n_samples, seed)
+    # "out": the way the part sticks out of the body; the body lies behind it
+    out = d if (X.mean(0) - np.median(B, 0)) @ d >= 0 else -d
+    offsets = np.array([v.offset * (d @ out) for v in views])  # along out
+    closed, opened = float(offsets.min()), views[int(np.argmax(offsets))]
+    e1 = np.cross(out, [1.0, 0, 0] if abs(out[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(out, e1)
+    s = X @ out
+    uv = np.stack([X @ e1, X @ e2], 1)
+    lo = uv.min(0) - voxel
+    ij = np.floor((uv - lo) / voxel).astype(int)
+    shape = tuple(ij.max(0) + 2)
+    flat = np.ravel_multi_index(ij.T, shape)
+    # each cell's rearmost sample: where the part's surface along that line was last seen
+    order = np.lexsort((s, flat))
+    first = order[np.r_[True, flat[order][1:] != flat[order][:-1]]]
+    cell, s_end = flat[first], s[first]
+    margin = cfg.margin_voxels * voxel
+    along = np.abs(mesh.face_normals[face[first]] @ out) < cfg.stop_cos  # walls run along the slide
+    cut = along & _vanished(X[first], X[first] - cfg.behind_voxels * voxel * out, part, opened, margin)
+    cell, s_end = cell[cut], s_end[cut]
+    if len(cell) < 4:
+        return None
+    ci, cj = np.unravel_index(cell, shape)
+    centres = (lo + (np.stack([ci, cj], 1) + 0.5) * voxel) @ np.stack([e1, e2])
+    max_steps = int(np.ceil((s_end.max() - (B @ out).min()) / voxel)) + 1
+    if max_steps < cfg.min_length_voxels:
+        return None
+    facing = np.abs(Bn @ out) >= cfg.stop_cos
+    stop_tree = cKDTree(B[facing]) if facing.any() else None
+    across = np.abs(mesh.face_normals[face] @ out) >= cfg.stop_cos  # the part's own panels across the slide
+    own_tree = cKDTree(X[across]) if across.any() else None
+    radius = cfg.stop_radius_voxels * voxel
+
+    def allowed_at(P):
+        """(len(P),) bool: no view of either state saw through P (start world, the part at its start
+        place), and no base surface across the slide is there with the part at its most closed."""
+        ok = np.ones(len(P), bool)
+        for v in views:
+            ok &= visibility_votes(transform_points(v.T_obs_from_start, P), v.images, margin)[0] < cfg.min_free
+        if stop_tree is not None:
+            ok &= ~np.isfinite(stop_tree.query(P + closed * out, distance_upper_bound=radius, workers=-1)[0])
+        return ok
+
+    def own_panel(P):
+        """(len(P),) bool: one of the part's own panels across the slide is at P (a drawer's back)."""
+        if own_tree is None:
+            return np.zeros(len(P), bool)
+        return np.isfinite(own_tree.query(P, distance_upper_bound=radius, workers=-1)[0])
+
+    k = np.arange(1, max_steps + 1)
+    P = (centres[:, None, :] + (s_end[:, None, None] - k[None, :, None] * voxel) * out).reshape(-1, 3)
+    allowed = allowed_at(P).reshape(len(ci), max_steps)
+    # a column also ends at the part's own panel across it, past the rounded rim where its wall was cut
+    allowed[:, cfg.own_skip_voxels:] &= ~own_panel(P).reshape(len(ci), max_steps)[:, cfg.own_skip_voxels:]
+    length = np.where(allowed.all(1), max_steps, np.argmin(allowed, axis=1))
+    reach = length >= cfg.min_length_voxels
+    if reach.mean() < cfg.min_columns:
+        return None
+    # the walls end together: at the part's own panel across them behind their seen ends (a drawer's
+    # back, seen from above), else at the median of the reaching columns' ends
+    s_back = float(np.median(s_end[reach] - length[reach] * voxel))
+    if across.any():
+        s_own = float(np.quantile(s[across], 0.01))
+        if s_own < np.median(s_end[reach]) - cfg.min_length_voxels * voxel:
+            s_back = max(s_back, s_own)
+    steps = np.clip(np.floor((s_end - s_back) / voxel + 1e-6), 0, length).astype(int) * reach
+    back = _hull_cells(ci[reach], cj[reach], shape)
+    bi, bj = np.nonzero(back)
+    bcentres = (lo + (np.stack([bi, bj], 1) + 0.5) * voxel) @ np.stack([e1, e2])
+    ok_back = allowed_at(bcentres + (s_back - 0.5 * voxel) * out)
+    # layer m spans s in [s_top - (m + 1) voxel, s_top - m voxel]
+    s_top = float(s_end.max())
+    layer = lambda x: np.floor((s_top - x) / voxel + 1e-6).astype(int)  # noqa: E731
+    m_back = int(layer(s_back))
+    occ = np.zeros(shape + (m_back + 1,), bool)
+    m0 = layer(s_end)
+    for i, j, a, n in zip(ci, cj, m0, steps):
+        if n > 0:
+            occ[i, j, a:min(a + n, m_back) + 1] = True
+    occ[bi[ok_back], bj[ok_back], m_back] = True
+    if not occ.any():
+        return None
+    verts, faces = _voxel_surface(occ)
+    W = (lo[0] + verts[:, :1] * voxel) * e1 + (lo[1] + verts[:, 1:2] * voxel) * e2 \
+        + (s_top - verts[:, 2:3] * voxel) * out
+    import trimesh
+
+    walls = trimesh.Trimesh(W, faces, process=True)
+    if walls.volume < 0:  # (e1, e2, -out) is left-handed: the squares were wound inwards
+        walls.invert()
+    colors = _colors(mesh)
+    if colors is not None:
+        _, nn = cKDTree(mesh.vertices).query(walls.vertices)
+        walls.visual.vertex_colors = colors[nn]
+    return SlideWalls(mesh=walls, length=float(np.median(s_end[reach]) - s_back),
+                      n_columns=int(np.count_nonzero(steps)))
+
+
+def _vanished(ends: np.ndarray, behind: np.ndarray, part: int, view: StateView, margin: float) -> np.ndarray:
+    """(n,) bool: the part's surface ends (n, 3) (start world) vanished behind the base, in `view`'s
+    state: of the views that saw an end, more saw the place behind it (n, 3) covered by base pixels
+    (label 0: a base surface there or in front of it) than by the part's own. A drawer's wall is last
+    seen where the body's front hides it; behind a closed end (a drawer's back seen from above) the part
+    covers itself."""
+    obs = view.images
+    E, Bh = (transform_points(view.T_obs_from_start, x) for x in (ends, behind))
+    base, own = np.zeros(len(E), int), np.zeros(len(E), int)
+    for v in range(obs.depth_m.shape[0]):
+        r_e, c_e, z_e, ok_e = _project(E, obs, v)
+        r_b, c_b, z_b, ok_b = _project(Bh, obs, v)
+        ok = ok_e & ok_b
+        d_e = np.where(ok, obs.depth_m[v, r_e * ok, c_e * ok], 0)
+        seen = ok & (d_e > 0) & (np.abs(d_e - z_e) <= margin)
+        d_b = np.where(seen, obs.depth_m[v, r_b * seen, c_b * seen], 0)
+        hidden = seen & (d_b > 0) & (d_b <= z_b + margin)  # a surface at the place or in front of it
+        lab = view.labels[v][r_b * hidden, c_b * hidden]
+        base += hidden & (lab == 0)
+        own += hidden & (lab == part)
+    return base > own
+
+
+def _project(P: np.ndarray, obs: StateImages, v: int):
+    """Pixel rows, columns, depths (n,) of world points P (n, 3) in view v, and (n,) inside the image."""
+    H, W = obs.depth_m.shape[1:]
+    T = np.linalg.inv(obs.T_world_cam_gl[v])
+    pc = P @ T[:3, :3].T + T[:3, 3]
+    z = -pc[:, 2]
+    ok = z > 1e-6
+    zz = np.where(ok, z, 1)
+    c = np.floor(obs.K_cv[0, 0] * pc[:, 0] / zz + obs.K_cv[0, 2]).astype(np.int64)
+    r = np.floor(obs.K_cv[1, 1] * -pc[:, 1] / zz + obs.K_cv[1, 2]).astype(np.int64)
+    ok &= (c >= 0) & (c < W) & (r >= 0) & (r < H)
+    return r, c, z, ok
+
+
+def _sample(mesh, n: int, seed: int):
+    """n area-weighted points on a trimesh (n, 3) and their faces (n,)."""
+    import trimesh
+
+    pts, face = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return np.asarray(pts, np.float64), np.asarray(face)
+
+
+def _colors(mesh):
+    """(n_vertices, 4) uint8 vertex colours of a trimesh, or None."""
+    vc = getattr(mesh.visual, "vertex_colors", None)
+    if vc is None or len(vc) != len(mesh.vertices):
+        return None
+    return np.asarray(vc).astype(np.uint8)
+
+
+def _hull_cells(ci: np.ndarray, cj: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(shape) bool: the grid cells whose centres lie in the convex hull of cells (ci, cj)."""
+    pts = np.stack([ci, cj], 1).astype(float)
+    out = np.zeros(shape, bool)
+    try:
+        hull = ConvexHull(pts)
+    except Exception:  # collinear cells: the cells themselves
+        out[ci, cj] = True
+        return out
+    gi, gj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")
+    q = np.stack([gi.ravel(), gj.ravel()], 1).astype(float)
+    inside = np.all(q @ hull.equations[:, :2].T + hull.equations[:, 2] <= 1e-9, axis=1)
+    out.ravel()[inside] = True
+    out[ci, cj] = True
+    return out
+
+
+def _voxel_surface(occ: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Boundary squares of an occupancy grid (A, B, M) bool: vertices (k, 3) in grid-corner units (cell
+    (a, b, m) spans [a, a + 1] x [b, b + 1] x [m, m + 1]) and triangles (f, 3), facing out."""
+    pad = np.pad(occ, 1)
+    quads = []
+    # for each axis and side: cells whose neighbour that way is empty get the square between them
+    for axis in range(3):
+        for side in (-1, 1):
+            nb = np.roll(pad, -side, axis=axis)
+            a, b, m = np.nonzero(pad & ~nb)
+            c = np.stack([a, b, m], 1) - 1  # back to occ's indices
+            if side == 1:
+                c[:, axis] += 1
+            quads.append(_squares(c, axis, side))
+    q = np.concatenate(quads)  # (k, 4, 3) corners
+    verts, inv = np.unique(q.reshape(-1, 3), axis=0, return_inverse=True)
+    inv = inv.reshape(-1, 4)
+    faces = np.concatenate([inv[:, [0, 1, 2]], inv[:, [0, 2, 3]]])
+    return verts.astype(np.float64), faces
+
+
+def _squares(c: np.ndarray, axis: int, side: int) -> np.ndarray:
+    """(k, 4, 3) corners of the unit squares at corner points c (k, 3) across `axis`, wound to face `side`."""
+    u, v = [a for a in range(3) if a != axis]
+    du, dv = np.zeros(3, int), np.zeros(3, int)
+    du[u], dv[v] = 1, 1
+    if (side < 0) != (axis == 1):  # du x dv along +axis for axes 0 and 2, -axis for 1
+        du, dv = dv, du
+    return np.stack([c, c + du, c + du + dv, c + dv], 1)

@@ -1,0 +1,120 @@
+"""A drawer's walls, hidden inside the body in both states, continued along its slide (slide_walls); a lid
+lifted off a pot, whose rim ends in plain sight, gets nothing."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from iaao_twin.gaussians import StateImages
+from iaao_twin.slide_walls import StateView, slide_walls
+from test_masks import render, ring_poses, write_capture
+
+VOXEL = 0.01
+W = H = 160
+K = np.array([[150.0, 0, W / 2], [0, 150.0, H / 2], [0, 0, 1]])
+
+
+def _box(lo, hi):
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    m = trimesh.creation.box(hi - lo)
+    m.apply_translation((lo + hi) / 2)
+    return m
+
+
+def _moved(meshes, t):
+    return [m.copy().apply_translation(t) for m in meshes]
+
+
+def _views(parts: list[list[trimesh.Trimesh]], moves, n_views=16):
+    """One state: parts[k] is part k's panels, moved by moves[k] (3,) there. Returns (StateImages, pixel
+    labels [(H, W)], rendered views)."""
+    scene, owner = [], []
+    for k, (panels, t) in enumerate(zip(parts, moves)):
+        scene += [(m, (120 + 40 * k, 100, 80)) for m in _moved(panels, t)]
+        owner += [k] * len(panels)
+    owner = np.array(owner + [-1])
+    views = [render(scene, T, K, W, H) for T in ring_poses(n_views, radius=1.5, height=0.9, target=(0, 0, 0.2))]
+    obs = StateImages(depth_m=np.stack([v.depth_m for v in views]), mask=np.stack([v.ids >= 0 for v in views]),
+                      rgb=np.stack([v.rgb for v in views]), K_cv=K,
+                      T_world_cam_gl=np.stack([v.T_world_cam_gl for v in views]))
+    labels = [owner[v.ids] for v in views]
+    return obs, labels, views
+
+
+def _seen_mesh(tmp_path, start, end, T_start_from_end):
+    """Part 1's TSDF mesh over both states, as reconstruct makes it (part_mesh on a written capture)."""
+    from iaao_twin.capture_format import load_capture
+    from iaao_twin.part_mesh import fuse_part_meshes
+
+    cap = load_capture(write_capture(tmp_path / "cap", start[2], end[2], K, W, H))
+    meshes = fuse_part_meshes(cap, {"start": start[1], "end": end[1]}, {0: np.eye(4), 1: T_start_from_end},
+                              VOXEL)
+    return meshes[1]
+
+
+def _samples(meshes, n=20000):
+    m = trimesh.util.concatenate(meshes)
+    return m.sample(n, return_index=True)
+
+
+def _cabinet():
+    """(body panels, drawer panels at its start place)."""
+    body = [_box((-0.2, -0.2, 0), (0.2, -0.19, 0.3)), _box((-0.2, 0.19, 0), (0.2, 0.2, 0.3)),
+            _box((-0.2, -0.2, 0), (-0.19, 0.2, 0.3)), _box((-0.2, -0.2, 0), (0.2, 0.2, 0.02)),
+            _box((-0.2, -0.2, 0.27), (0.2, 0.2, 0.28))]
+    drawer = [_box((0.2, -0.2, 0.01), (0.22, 0.2, 0.28)), _box((-0.1, -0.18, 0.04), (0.2, -0.17, 0.26)),
+              _box((-0.1, 0.17, 0.04), (0.2, 0.18, 0.26)), _box((-0.1, -0.18, 0.04), (0.2, 0.18, 0.05)),
+              _box((-0.1, -0.18, 0.04), (-0.09, 0.18, 0.26))]
+    return body, drawer
+
+
+def test_a_drawers_hidden_walls_are_continued_to_its_back(tmp_path):
+    # a cabinet open at the front (x = 0.2), 0.4 deep; a drawer 0.3 long (its back at x = -0.1 when
+    # closed), open 2 cm at the start and 12 cm at the end: its last 18 cm are never seen
+    body, drawer = _cabinet()
+    start = _views([body, drawer], [(0, 0, 0), (0, 0, 0)])
+    end = _views([body, drawer], [(0, 0, 0), (0.08, 0, 0)])
+    seen = _seen_mesh(tmp_path, start, end, _translation(-0.08))
+    bp, bf = _samples(body)
+    bn = trimesh.util.concatenate(body).face_normals[bf]
+    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08), 0.08)]
+    sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL)
+    assert sw is not None
+    assert sw.length > 0.08
+    both = trimesh.util.concatenate([seen, sw.mesh])
+    gt, _ = _samples(drawer)
+    d = cKDTree(both.sample(40000)).query(gt)[0]
+    d0 = cKDTree(seen.sample(40000)).query(gt)[0]
+    # of the drawer's surface within 2.5 voxels of the mesh: 0.64 seen, 0.84 with the walls (measured)
+    assert np.mean(d0 < 2.5 * VOXEL) < 0.7
+    assert np.mean(d < 2.5 * VOXEL) > np.mean(d0 < 2.5 * VOXEL) + 0.15
+    assert sw.mesh.vertices[:, 0].min() > -0.1 - 2 * VOXEL  # ends at the drawer's own back, seen from above
+    # the continuation stays inside the drawer's cross-section (its front is 0.4 wide, 0.27 high)
+    assert np.all(np.abs(sw.mesh.vertices[:, 1]) < 0.2 + 1.5 * VOXEL)
+    assert np.all((sw.mesh.vertices[:, 2] > 0.01 - 1.5 * VOXEL) & (sw.mesh.vertices[:, 2] < 0.28 + 1.5 * VOXEL))
+
+
+def test_a_lid_lifted_off_a_pot_gets_no_walls(tmp_path):
+    pot = [_box((-0.15, -0.15, 0), (0.15, -0.14, 0.2)), _box((-0.15, 0.14, 0), (0.15, 0.15, 0.2)),
+           _box((-0.15, -0.15, 0), (-0.14, 0.15, 0.2)), _box((0.14, -0.15, 0), (0.15, 0.15, 0.2)),
+           _box((-0.15, -0.15, 0), (0.15, 0.15, 0.01))]
+    lid = [_box((-0.16, -0.16, 0.2), (0.16, 0.16, 0.215)), _box((-0.16, -0.16, 0.17), (-0.15, 0.16, 0.2)),
+           _box((0.15, -0.16, 0.17), (0.16, 0.16, 0.2)), _box((-0.16, -0.16, 0.17), (0.16, -0.15, 0.2)),
+           _box((-0.16, 0.15, 0.17), (0.16, 0.16, 0.2))]  # a plate with a rim over the pot's walls
+    start = _views([pot, lid], [(0, 0, 0), (0, 0, 0)])
+    end = _views([pot, lid], [(0, 0, 0), (0, 0, 0.08)])
+    seen = _seen_mesh(tmp_path, start, end, _translation(-0.08, axis=2))
+    bp, bf = _samples(pot)
+    bn = trimesh.util.concatenate(pot).face_normals[bf]
+    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08, axis=2), 0.08)]
+    sw = slide_walls(seen, 1, np.array([0, 0, 1.0]), bp, bn, views, VOXEL)
+    assert sw is None or sw.length < 3 * VOXEL
+
+
+def _translation(t, axis=0):
+    """(4, 4) start world -> the world of a state where the part moved by t along `axis`."""
+    T = np.eye(4)
+    T[axis, 3] = t
+    return T
