@@ -62,7 +62,7 @@ class StateView:
 @dataclass
 class SlideWalls:
     mesh: object  # trimesh.Trimesh, start world
-    length: float  # how far the walls were continued behind their rearmost seen end (metres)
+    length: float  # the median column's length behind its seen end (metres)
     n_columns: int  # cross-section cells continued
 
 
@@ -180,7 +180,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     if colors is not None:
         _, nn = cKDTree(mesh.vertices).query(walls.vertices)
         walls.visual.vertex_colors = colors[nn]
-    return SlideWalls(mesh=walls, length=float(np.median(s_end[reach]) - s_back),
+    return SlideWalls(mesh=walls, length=float(np.median(steps[steps > 0]) * voxel) if steps.any() else 0.0,
                       n_columns=int(np.count_nonzero(steps)))
 
 
