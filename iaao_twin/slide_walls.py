@@ -46,7 +46,7 @@ class SlideWallsConfig:
     stop_radius_voxels: float = 1.5  # ... and stops a column passing this close
     own_skip_voxels: int = 3  # the part's own panels across the slide stop a column from this step on
     min_length_voxels: int = 4  # shorter continuations are not added
-    min_columns: float = 0.25  # this fraction of the vanished ends must reach that length
+    min_columns: float = 0.1  # this fraction of the vanished ends must reach that length
     samples_per_voxel_area: float = 4.0  # surface samples of the part per voxel area (its cross-section)
 
 
