@@ -47,6 +47,7 @@ class SlideWallsConfig:
     own_skip_voxels: int = 3  # the part's own panels across the slide stop a column from this step on
     min_length_voxels: int = 4  # shorter continuations are not added
     min_columns: float = 0.1  # this fraction of the vanished ends must reach that length
+    max_ran_out: float = 0.25  # ... and at most this fraction of those may run out of the body
     samples_per_voxel_area: float = 4.0  # surface samples of the part per voxel area (its cross-section)
 
 
@@ -119,15 +120,18 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     own_tree = cKDTree(X[across]) if across.any() else None
     radius = cfg.stop_radius_voxels * voxel
 
-    def allowed_at(P):
-        """(len(P),) bool: no view of either state saw through P (start world, the part at its start
-        place), and no base surface across the slide is there with the part at its most closed."""
+    def unseen(P):
+        """(len(P),) bool: no view of either state saw through P (start world, the part at its start)."""
         ok = np.ones(len(P), bool)
         for v in views:
             ok &= visibility_votes(transform_points(v.T_obs_from_start, P), v.images, margin)[0] < cfg.min_free
-        if stop_tree is not None:
-            ok &= ~np.isfinite(stop_tree.query(P + closed * out, distance_upper_bound=radius, workers=-1)[0])
         return ok
+
+    def base_panel(P):
+        """(len(P),) bool: a base surface across the slide is at P with the part at its most closed."""
+        if stop_tree is None:
+            return np.zeros(len(P), bool)
+        return np.isfinite(stop_tree.query(P + closed * out, distance_upper_bound=radius, workers=-1)[0])
 
     def own_panel(P):
         """(len(P),) bool: one of the part's own panels across the slide is at P (a drawer's back)."""
@@ -137,11 +141,20 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
 
     k = np.arange(1, max_steps + 1)
     P = (centres[:, None, :] + (s_end[:, None, None] - k[None, :, None] * voxel) * out).reshape(-1, 3)
-    allowed = allowed_at(P).reshape(len(ci), max_steps)
+    shape2 = (len(ci), max_steps)
+    panel = base_panel(P).reshape(shape2)
     # a column also ends at the part's own panel across it, past the rounded rim where its wall was cut
-    allowed[:, cfg.own_skip_voxels:] &= ~own_panel(P).reshape(len(ci), max_steps)[:, cfg.own_skip_voxels:]
+    panel[:, cfg.own_skip_voxels:] |= own_panel(P).reshape(shape2)[:, cfg.own_skip_voxels:]
+    allowed = unseen(P).reshape(shape2) & ~panel
     length = np.where(allowed.all(1), max_steps, np.argmin(allowed, axis=1))
-    reach = length >= cfg.min_length_voxels
+    long = length >= cfg.min_length_voxels
+    # a column must end inside the body: one that ran out of it met nothing that held the part's end.
+    # When many do, nothing says where the part ends (a cap's skirt continued down the inside of its
+    # bottle, which no camera sees either: 48 of 77 ran out on 3763; none on the drawers)
+    ran_out = long & (length >= max_steps)
+    if ran_out.sum() > cfg.max_ran_out * long.sum():
+        return None
+    reach = long & ~ran_out
     if reach.mean() < cfg.min_columns:
         return None
     # the walls end together: at the part's own panel across them behind their seen ends (a drawer's
@@ -155,7 +168,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     back = _hull_cells(ci[reach], cj[reach], shape)
     bi, bj = np.nonzero(back)
     bcentres = (lo + (np.stack([bi, bj], 1) + 0.5) * voxel) @ np.stack([e1, e2])
-    ok_back = allowed_at(bcentres + (s_back - 0.5 * voxel) * out)
+    Pb = bcentres + (s_back - 0.5 * voxel) * out
+    ok_back = unseen(Pb) & ~base_panel(Pb)
     # layer m spans s in [s_top - (m + 1) voxel, s_top - m voxel]
     s_top = float(s_end.max())
     layer = lambda x: np.floor((s_top - x) / voxel + 1e-6).astype(int)  # noqa: E731
