@@ -18,7 +18,9 @@ column is marched backwards, a voxel at a time, and stops where
 The walls end together: at the part's own rearmost panel across them when it lies behind their seen ends,
 else at the median of the columns' ends; a panel over the hull of the continued cells closes them there
 where no view saw through it. Nothing is added when fewer than `min_columns` of the vanished ends run
-`min_length_voxels` or more (a lid lifted off its pot: its rim ends in plain sight, above the pot). The
+`min_length_voxels` or more (a lid lifted off its pot: its rim ends in plain sight, above the pot), or
+when more than `max_ran_out` of those ran out of the body without meeting anything: then nothing says
+where the part ends (3763's cap, continued down the inside of its bottle, which no camera sees either). The
 continuation is the surface of those columns (a voxel surface in the slide's frame), added to the part's
 mesh; the twin's notes say how far it reaches. Where a drawer was never seen at its most closed, its
 length is not known: the walls run to the body's back (the storage's middle drawer: 7 cm longer than it).
