@@ -21,8 +21,21 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import part_motion
+from .cameras import project
 from .gaussians import StateImages
 from .joints import transform_points
+
+
+def pixels(points: np.ndarray, obs: StateImages, v: int):
+    """Pixel rows, columns and depths (n,) of world points (n, 3) in view v of `obs` (cameras.project),
+    and (n,) bool: in front of the camera and inside the image (rows and columns count only there)."""
+    H, W = obs.depth_m.shape[1:]
+    uv, z = project(points, obs.K_cv, obs.T_world_cam_gl[v])
+    ok = z > 1e-6
+    uv = np.floor(np.where(ok[:, None], uv, 0)).astype(np.int64)
+    u, r = uv[:, 0], uv[:, 1]
+    ok &= (u >= 0) & (u < W) & (r >= 0) & (r < H)
+    return r, u, z, ok
 
 
 def visibility_votes(points: np.ndarray, obs: StateImages, margin: float) -> tuple[np.ndarray, np.ndarray]:
@@ -31,19 +44,11 @@ def visibility_votes(points: np.ndarray, obs: StateImages, margin: float) -> tup
     points : (n, 3) in the world frame of `obs`. margin : depth tolerance (metres).
     Returns (free (n,) int, occupied (n,) int).
     """
-    V, H, W = obs.depth_m.shape
     free = np.zeros(len(points), dtype=np.int32)
     occ = np.zeros(len(points), dtype=np.int32)
     P = points.astype(np.float64)
-    K = obs.K_cv
-    for v in range(V):
-        T_cam_world = np.linalg.inv(obs.T_world_cam_gl[v])
-        pc = P @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-        z = -pc[:, 2]
-        ok = z > 1e-6
-        u = np.floor(K[0, 0] * pc[:, 0] / np.where(ok, z, 1) + K[0, 2]).astype(np.int64)
-        r = np.floor(K[1, 1] * -pc[:, 1] / np.where(ok, z, 1) + K[1, 2]).astype(np.int64)
-        ok &= (u >= 0) & (u < W) & (r >= 0) & (r < H)
+    for v in range(obs.depth_m.shape[0]):
+        r, u, z, ok = pixels(P, obs, v)
         idx = np.flatnonzero(ok)
         d = obs.depth_m[v, r[idx], u[idx]]
         background = d <= 0

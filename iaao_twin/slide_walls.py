@@ -32,11 +32,11 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy import ndimage
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .gaussians import StateImages
 from .joints import transform_points
-from .moving_parts import visibility_votes
+from .moving_parts import pixels, visibility_votes
 
 
 @dataclass
@@ -210,8 +210,8 @@ def _vanished(ends: np.ndarray, behind: np.ndarray, part: int, view: StateView, 
     E, Bh = (transform_points(view.T_obs_from_start, x) for x in (ends, behind))
     base, own = np.zeros(len(E), int), np.zeros(len(E), int)
     for v in range(obs.depth_m.shape[0]):
-        r_e, c_e, z_e, ok_e = _project(E, obs, v)
-        r_b, c_b, z_b, ok_b = _project(Bh, obs, v)
+        r_e, c_e, z_e, ok_e = pixels(E, obs, v)
+        r_b, c_b, z_b, ok_b = pixels(Bh, obs, v)
         ok = ok_e & ok_b
         d_e = np.where(ok, obs.depth_m[v, r_e * ok, c_e * ok], 0)
         seen = ok & (d_e > 0) & (np.abs(d_e - z_e) <= margin)
@@ -221,20 +221,6 @@ def _vanished(ends: np.ndarray, behind: np.ndarray, part: int, view: StateView, 
         base += hidden & (lab == 0)
         own += hidden & (lab == part)
     return base > own
-
-
-def _project(P: np.ndarray, obs: StateImages, v: int):
-    """Pixel rows, columns, depths (n,) of world points P (n, 3) in view v, and (n,) inside the image."""
-    H, W = obs.depth_m.shape[1:]
-    T = np.linalg.inv(obs.T_world_cam_gl[v])
-    pc = P @ T[:3, :3].T + T[:3, 3]
-    z = -pc[:, 2]
-    ok = z > 1e-6
-    zz = np.where(ok, z, 1)
-    c = np.floor(obs.K_cv[0, 0] * pc[:, 0] / zz + obs.K_cv[0, 2]).astype(np.int64)
-    r = np.floor(obs.K_cv[1, 1] * -pc[:, 1] / zz + obs.K_cv[1, 2]).astype(np.int64)
-    ok &= (c >= 0) & (c < W) & (r >= 0) & (r < H)
-    return r, c, z, ok
 
 
 def _sample(mesh, n: int, seed: int):
@@ -259,7 +245,7 @@ def _hull_cells(ci: np.ndarray, cj: np.ndarray, shape: tuple[int, int]) -> np.nd
     out = np.zeros(shape, bool)
     try:
         hull = ConvexHull(pts)
-    except Exception:  # collinear cells: the cells themselves
+    except QhullError:  # collinear cells: the cells themselves
         out[ci, cj] = True
         return out
     gi, gj = np.meshgrid(np.arange(shape[0]), np.arange(shape[1]), indexing="ij")

@@ -71,8 +71,8 @@ def _cabinet():
 
 
 def test_a_drawers_hidden_walls_are_continued_to_its_back(tmp_path):
-    # a cabinet open at the front (x = 0.2), 0.4 deep; a drawer 0.3 long (its back at x = -0.1 when
-    # closed), open 2 cm at the start and 12 cm at the end: its last 18 cm are never seen
+    # a cabinet open at the front (x = 0.2), 0.4 deep, with a drawer 0.3 long (its back at x = -0.1),
+    # closed at the start and open 8 cm at the end: its outer sides and bottom stay inside the body
     body, drawer = _cabinet()
     start = _views([body, drawer], [(0, 0, 0), (0, 0, 0)])
     end = _views([body, drawer], [(0, 0, 0), (0.08, 0, 0)])
