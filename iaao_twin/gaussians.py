@@ -13,7 +13,7 @@ and pixel each point came from.
 from __future__ import annotations
 
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -114,7 +114,8 @@ def _edge_pixels(depth_m: np.ndarray, rel: float) -> np.ndarray:
 class StateImages:
     """All views of one state in memory: depth_m (V, H, W) float32 (0 = none), mask (V, H, W) bool or
     None, rgb (V, H, W, 3) uint8, K_cv (3, 3), T_world_cam_gl (V, 4, 4); noise_px (V,) each view's
-    estimated depth noise std in pixel footprints (nan = not estimated)."""
+    estimated depth noise std in pixel footprints (nan = not estimated); free_depth: per view, the depth
+    that free-space tests use (moving_parts.free_space_depth), filled in on first use."""
 
     depth_m: np.ndarray
     mask: np.ndarray | None
@@ -122,6 +123,7 @@ class StateImages:
     K_cv: np.ndarray
     T_world_cam_gl: np.ndarray
     noise_px: np.ndarray | None = None
+    free_depth: dict = field(default_factory=dict, repr=False, compare=False)
 
 
 def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: float = 0.1,

@@ -57,7 +57,8 @@ def ground_cap(points: np.ndarray, colors: np.ndarray | None, views: list[tuple[
                       np.full(gx.size, z_g + 0.5 * voxel)], axis=1)
     free = np.zeros(len(cells), dtype=np.int64)
     for obs, T_obs_from_start in views:
-        free += visibility_votes(transform_points(T_obs_from_start, cells), obs, cfg.margin_voxels * voxel)[0]
+        free += visibility_votes(transform_points(T_obs_from_start, cells), obs, cfg.margin_voxels * voxel,
+                                 dropouts="unknown")[0]
     cap = free == 0
     height = float(P[:, 2].max() - z_g)
     floor = P[(P[:, 2] > z_g + 3 * voxel) & (P[:, 2] < z_g + cfg.raised_floor * height)]

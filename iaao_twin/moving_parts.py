@@ -38,25 +38,66 @@ def pixels(points: np.ndarray, obs: StateImages, v: int):
     return r, u, z, ok
 
 
-def visibility_votes(points: np.ndarray, obs: StateImages, margin: float) -> tuple[np.ndarray, np.ndarray]:
+def free_space_depth(obs: StateImages, v: int, radius_px: int = 2, rounds: int = 3) -> np.ndarray:
+    """(H, W) float32: view v's depth with the object pixels the sensor lost filled in, 0 = unknown.
+
+    A depth sensor loses pixels at depth edges and grazing angles (6-7 % of the object pixels with
+    `capture --depth-noise 1.5`): the ray hit the object, at a depth it did not measure. Such an object
+    pixel (in the mask) takes the farthest object depth within radius_px pixels, grown `rounds` times: at
+    an edge, the far side. Larger holes stay unknown. Cached in obs.free_depth.
+    """
+    d = obs.free_depth.get(v)
+    if d is not None:
+        return d
+    d = obs.depth_m[v]
+    if obs.mask is not None:
+        hole = obs.mask[v] & ~(d > 0)
+        if hole.any():
+            import cv2
+
+            kernel = np.ones((2 * radius_px + 1,) * 2, np.uint8)
+            d = np.where(obs.mask[v] & (d > 0), d, 0).astype(np.float32)
+            for _ in range(rounds):
+                d = np.where(hole & ~(d > 0), cv2.dilate(d, kernel), d)
+            d = np.where(obs.mask[v], d, obs.depth_m[v]).astype(np.float32)
+    obs.free_depth[v] = d
+    return d
+
+
+def visibility_votes(points: np.ndarray, obs: StateImages, margin: float,
+                     dropouts: str = "far") -> tuple[np.ndarray, np.ndarray]:
     """Count, per point, the views that saw through its place and the views that saw a surface there.
 
+    A view saw through a place when its pixel there is background (outside the object's mask, or without
+    depth when there are no masks), or its depth lies beyond the place. An object pixel without depth (a
+    sensor dropout) counts with
+    - dropouts="far": the farthest depth around it (free_space_depth). To find what moved: at a drawer
+      front's edge the far side is as often the truth (counted as unknown, the storage's moved start
+      points with depth noise went 18,300 -> 14,000 and two of its drawers were lost);
+    - dropouts="unknown": neither way. To add surface no camera saw (slide walls, the ground cap, part
+      mesh pieces): counted as seen through, the dropouts along a body's walls stopped a drawer's hidden
+      walls (0.25 -> 0.08 long) and most of a cabinet's ground cap; filled, its edges did.
     points : (n, 3) in the world frame of `obs`. margin : depth tolerance (metres).
     Returns (free (n,) int, occupied (n,) int).
     """
+    if dropouts not in ("far", "unknown"):
+        raise ValueError(f"dropouts must be 'far' or 'unknown', got {dropouts!r}")
     free = np.zeros(len(points), dtype=np.int32)
     occ = np.zeros(len(points), dtype=np.int32)
     P = points.astype(np.float64)
     for v in range(obs.depth_m.shape[0]):
         r, u, z, ok = pixels(P, obs, v)
         idx = np.flatnonzero(ok)
-        d = obs.depth_m[v, r[idx], u[idx]]
-        background = d <= 0
-        if obs.mask is not None:
-            background |= ~obs.mask[v, r[idx], u[idx]]
+        depth = free_space_depth(obs, v) if dropouts == "far" else obs.depth_m[v]
+        d = depth[r[idx], u[idx]]
+        if obs.mask is None:
+            background = d <= 0
+        else:
+            background = ~obs.mask[v, r[idx], u[idx]]
+        measured = ~background & (d > 0)
         zi = z[idx]
-        free[idx] += (background | (d > zi + margin)).astype(np.int32)
-        occ[idx] += (~background & (np.abs(d - zi) <= margin)).astype(np.int32)
+        free[idx] += (background | (measured & (d > zi + margin))).astype(np.int32)
+        occ[idx] += (measured & (np.abs(d - zi) <= margin)).astype(np.int32)
     return free, occ
 
 

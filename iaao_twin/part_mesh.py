@@ -210,9 +210,10 @@ def _vacated(points: np.ndarray, images: dict, T_base: np.ndarray, T_part: np.nd
     from .joints import transform_points
     from .moving_parts import visibility_votes
 
-    seen = visibility_votes(points, images["start"], margin)[1] > 0
-    free, occ = visibility_votes(transform_points(T_base, points), images["end"], margin)
-    free_moved, occ_moved = visibility_votes(transform_points(T_part, points), images["end"], margin)
+    seen = visibility_votes(points, images["start"], margin, "unknown")[1] > 0
+    free, occ = visibility_votes(transform_points(T_base, points), images["end"], margin, "unknown")
+    free_moved, occ_moved = visibility_votes(transform_points(T_part, points), images["end"], margin,
+                                             "unknown")
     return seen & (free > occ) & ~(free_moved > occ_moved)
 
 

@@ -126,7 +126,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         """(len(P),) bool: no view of either state saw through P (start world, the part at its start)."""
         ok = np.ones(len(P), bool)
         for v in views:
-            ok &= visibility_votes(transform_points(v.T_obs_from_start, P), v.images, margin)[0] < cfg.min_free
+            ok &= visibility_votes(transform_points(v.T_obs_from_start, P), v.images, margin,
+                                  dropouts="unknown")[0] < cfg.min_free
         return ok
 
     def base_panel(P):

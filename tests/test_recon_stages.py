@@ -146,10 +146,31 @@ def test_visibility_votes_free_and_occupied():
     K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
     T = np.eye(4)
     T[2, 3] = 1.0  # camera at z=1 looking along -z (OpenGL)
-    obs = gs.StateImages(depth_m=np.ones((1, 64, 64), np.float32), mask=np.ones((1, 64, 64), bool),
-                         rgb=np.zeros((1, 64, 64, 3), np.uint8), K_cv=K, T_world_cam_gl=T[None])
-    free, occ = moving_parts.visibility_votes(np.array([[0, 0, 0.5], [0, 0, 0.0], [0, 0, -0.5]]), obs, 0.01)
-    assert free.tolist() == [1, 0, 0] and occ.tolist() == [0, 1, 0]
+    pts = np.array([[0, 0, 0.5], [0, 0, 0.0], [0, 0, -0.5]])
+
+    def votes(depth, mask, dropouts="far"):
+        obs = gs.StateImages(depth_m=depth[None].astype(np.float32), mask=None if mask is None else mask[None],
+                             rgb=np.zeros((1, 64, 64, 3), np.uint8), K_cv=K, T_world_cam_gl=T[None])
+        free, occ = moving_parts.visibility_votes(pts, obs, 0.01, dropouts)
+        return free.tolist(), occ.tolist()
+
+    ones, inside = np.ones((64, 64)), np.ones((64, 64), bool)
+    assert votes(ones, inside) == ([1, 0, 0], [0, 1, 0])
+    # a dropout (an object pixel without depth) takes its neighbours' depth; a large hole says nothing
+    hole = ones.copy()
+    hole[30:35, 30:35] = 0
+    assert votes(hole, inside) == ([1, 0, 0], [0, 1, 0])
+    assert votes(np.zeros((64, 64)), inside) == ([0, 0, 0], [0, 0, 0])
+    # at an edge the far side: a step from 0.8 m (columns < 32) to 1 m, with the edge's pixels lost
+    step = np.where(np.arange(64)[None, :] < 32, 0.8, 1.0) * ones
+    step[:, 31:33] = 0
+    assert votes(step, inside) == ([1, 0, 0], [0, 1, 0])
+    # ... or, asked to, says nothing
+    assert votes(hole, inside, "unknown") == ([0, 0, 0], [0, 0, 0])
+    assert votes(step, inside, "unknown") == ([0, 0, 0], [0, 0, 0])
+    # outside the mask is background, and so is no depth without masks
+    assert votes(ones, ~inside) == ([1, 1, 1], [0, 0, 0])
+    assert votes(np.zeros((64, 64)), None) == ([1, 1, 1], [0, 0, 0])
 
 
 def test_split_moving_separates_touching_door_and_drawer():
