@@ -585,7 +585,8 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
     meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel,
                                         state_images={name: d.images for name, d in data.items()})
-    _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes)
+    _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes,
+                     up=np.array([0.0, 0.0, 1.0]) if close_bottom else None)
     if close_bottom and 0 in meshes:
         pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
         rgb = (255 * col).round().astype(np.uint8)
@@ -615,8 +616,10 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     return parts
 
 
-def _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes) -> None:
-    """Add to each sliding part's mesh the walls it hid inside the body (slide_walls), in place."""
+def _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes,
+                     up=None) -> None:
+    """Add to each sliding part's mesh the walls it hid inside the body (slide_walls), in place; up: the
+    world's up with gravity (a horizontal slide's floor), else None."""
     base_pts = base_nrm = None
     for j in joints:
         if j.type != "prismatic" or j.parent != names[0] or j.child not in names:
@@ -629,14 +632,15 @@ def _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, name
         views = [slide_walls.StateView(data["start"].images, pixel_labels["start"], np.eye(4), 0.0),
                  slide_walls.StateView(data["end"].images, pixel_labels["end"], np.linalg.inv(T_se[k]),
                                        j.value_end - j.value_start)]
-        sw = slide_walls.slide_walls(meshes[k], k, j.direction, base_pts, base_nrm, views, voxel)
+        sw = slide_walls.slide_walls(meshes[k], k, j.direction, base_pts, base_nrm, views, voxel, up=up)
         if sw is None:
             continue
         import trimesh
 
         meshes[k] = trimesh.util.concatenate([meshes[k], sw.mesh])
+        floor = f", a floor of {sw.n_floor} cells under them" if sw.n_floor else ""
         notes.append(f"{j.child}: its walls continued {sw.length:.3g} units into the body along its slide "
-                     f"({sw.n_columns} columns no camera saw; see slide_walls)")
+                     f"({sw.n_columns} columns no camera saw{floor}; see slide_walls)")
 
 
 def _part_points(data, lab_s, lab_e, k, T_se):

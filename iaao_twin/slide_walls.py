@@ -22,7 +22,14 @@ where no view saw through it. Nothing is added when fewer than `min_columns` of 
 when more than `max_ran_out` of those ran out of the body without meeting anything: then nothing says
 where the part ends (3763's cap, continued down the inside of its bottle, which no camera sees either). The
 continuation is the surface of those columns (a voxel surface in the slide's frame), added to the part's
-mesh; the twin's notes say how far it reaches. Where a drawer was never seen at its most closed, its
+mesh; the twin's notes say how far it reaches.
+
+With gravity (`up` given) a part that slides horizontally also gets a floor: a drawer under another one
+shows no camera its bottom, inside or out (the cameras look down, and the drawer above covers it), so its
+bottom has no seen end to continue. The continued cells' lowest row, across their span, is marched back
+like the walls, from the part's rearmost surface in each cell (its front's inside) to the walls' end, and
+stops where a view saw through (the built-in storage's two lower drawers: CD-m 9.11 / 6.05 with the walls
+alone, 1.69 / 0.47 with the floor). Where a drawer was never seen at its most closed, its
 length is not known: the walls run to the body's back (the storage's middle drawer: 7 cm longer than it).
 """
 
@@ -51,6 +58,7 @@ class SlideWallsConfig:
     min_columns: float = 0.1  # this fraction of the vanished ends must reach that length
     max_ran_out: float = 0.25  # ... and at most this fraction of those may run out of the body
     samples_per_voxel_area: float = 4.0  # surface samples of the part per voxel area (its cross-section)
+    horizontal_cos: float = 0.3  # with `up`: a slide this close to horizontal gets a floor under its walls
 
 
 @dataclass
@@ -66,12 +74,13 @@ class StateView:
 class SlideWalls:
     mesh: object  # trimesh.Trimesh, start world
     length: float  # the median column's length behind its seen end (metres)
-    n_columns: int  # cross-section cells continued
+    n_columns: int  # cross-section cells of the walls continued
+    n_floor: int = 0  # cells of the floor under them (a horizontal slide with `up` given)
 
 
 def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray, base_normals: np.ndarray,
                 views: list[StateView], voxel: float, config: SlideWallsConfig | None = None,
-                seed: int = 0) -> SlideWalls | None:
+                seed: int = 0, up: np.ndarray | None = None) -> SlideWalls | None:
     """The hidden continuation of a sliding part's walls, or None when nothing was hidden behind it.
 
     mesh : trimesh.Trimesh, part `part`'s TSDF mesh in the start world (the base is part 0).
@@ -79,6 +88,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     base_points, base_normals : (n, 3) the base's points and unit normals in the start world.
     views : each state's images, pixel labels, map from the start world and the part's offset there.
     voxel : cell size (metres).
+    up : (3,) the world's up (gravity known), or None. A part sliding horizontally then also gets a floor
+        under its walls, where no view saw through (see the module docstring).
     """
     cfg = config or SlideWallsConfig()
     d = np.asarray(direction, dtype=np.float64)
@@ -169,6 +180,21 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
             s_back = max(s_back, s_own)
     steps = np.clip(np.floor((s_end - s_back) / voxel + 1e-6), 0, length).astype(int) * reach
     back = _hull_cells(ci[reach], cj[reach], shape)
+    wall_steps, f_steps = steps, np.zeros(0, int)
+    if up is not None and abs(out @ np.asarray(up, float)) < cfg.horizontal_cos:
+        # a floor under the walls: the lowest row of the continued cells, across their span, from the
+        # part's rearmost seen surface in each cell (its front's inside) back to the walls' end
+        fi, fj, fs = _floor_cells(ci[reach], cj[reach], e1, e2, np.asarray(up, float),
+                                  np.unravel_index(flat[first], shape), s[first], s_end[reach])
+        if len(fi):
+            k2 = np.arange(1, max_steps + 1)
+            fc = (lo + (np.stack([fi, fj], 1) + 0.5) * voxel) @ np.stack([e1, e2])
+            Pf = (fc[:, None, :] + (fs[:, None, None] - k2[None, :, None] * voxel) * out).reshape(-1, 3)
+            ok_f = (unseen(Pf) & ~base_panel(Pf)).reshape(len(fi), max_steps)
+            f_len = np.where(ok_f.all(1), max_steps, np.argmin(ok_f, axis=1))
+            f_steps = np.clip(np.floor((fs - s_back) / voxel + 1e-6), 0, f_len).astype(int)
+            ci, cj = np.r_[ci, fi], np.r_[cj, fj]
+            s_end, steps = np.r_[s_end, fs], np.r_[steps, f_steps]
     bi, bj = np.nonzero(back)
     bcentres = (lo + (np.stack([bi, bj], 1) + 0.5) * voxel) @ np.stack([e1, e2])
     Pb = bcentres + (s_back - 0.5 * voxel) * out
@@ -197,8 +223,9 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     if colors is not None:
         _, nn = cKDTree(mesh.vertices).query(walls.vertices)
         walls.visual.vertex_colors = colors[nn]
-    return SlideWalls(mesh=walls, length=float(np.median(steps[steps > 0]) * voxel) if steps.any() else 0.0,
-                      n_columns=int(np.count_nonzero(steps)))
+    return SlideWalls(mesh=walls, length=float(np.median(wall_steps[wall_steps > 0]) * voxel)
+                      if wall_steps.any() else 0.0, n_columns=int(np.count_nonzero(wall_steps)),
+                      n_floor=int(np.count_nonzero(f_steps)))
 
 
 def _vanished(ends: np.ndarray, behind: np.ndarray, part: int, view: StateView, margin: float) -> np.ndarray:
@@ -222,6 +249,34 @@ def _vanished(ends: np.ndarray, behind: np.ndarray, part: int, view: StateView, 
         base += hidden & (lab == 0)
         own += hidden & (lab == part)
     return base > own
+
+
+def _floor_cells(ci, cj, e1, e2, up, all_cells, all_s, s_end):
+    """The floor row under continued cells (ci, cj): (rows (f,), columns (f,), s (f,) where each starts).
+
+    The row is the continued cells' lowest along `up`; it spans their extent across it. A floor cell
+    starts at the part's rearmost sample in it (all_cells (rows, columns) and all_s of every cell's
+    rearmost sample), else at the continued cells' median start s_end.
+    """
+    A = np.stack([e1, e2])  # (2, 3): grid axes in the world
+    a = int(np.argmax(np.abs(A @ up)))  # the grid axis closest to up
+    if abs(A[a] @ up) < 0.9:
+        return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
+    idx = np.stack([ci, cj], 1)
+    h = idx[:, a] * np.sign(A[a] @ up)
+    row = int(idx[np.argmin(h), a])
+    other = idx[:, 1 - a]
+    span = np.arange(other.min(), other.max() + 1)
+    cells = np.zeros((len(span), 2), int)
+    cells[:, a], cells[:, 1 - a] = row, span
+    start = np.full(len(span), float(np.median(s_end)))
+    lut = {(int(i), int(j)): float(v) for i, j, v in zip(all_cells[0], all_cells[1], all_s)}
+    for n, (i, j) in enumerate(cells):
+        if (int(i), int(j)) in lut:
+            start[n] = lut[(int(i), int(j))]
+    taken = set(zip(ci.tolist(), cj.tolist()))
+    keep = np.array([(int(i), int(j)) not in taken for i, j in cells], bool)
+    return cells[keep, 0], cells[keep, 1], start[keep]
 
 
 def _sample(mesh, n: int, seed: int):

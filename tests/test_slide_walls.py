@@ -96,6 +96,32 @@ def test_a_drawers_hidden_walls_are_continued_to_its_back(tmp_path):
     assert np.all((sw.mesh.vertices[:, 2] > 0.01 - 1.5 * VOXEL) & (sw.mesh.vertices[:, 2] < 0.28 + 1.5 * VOXEL))
 
 
+def test_a_covered_drawer_gets_a_floor_under_its_walls_with_gravity(tmp_path):
+    # the same drawer with a lid: from above no camera sees its bottom, inside or out, so its walls are
+    # continued but nothing says the bottom is there, unless gravity says which way is down
+    body, drawer = _cabinet()
+    bottom = drawer[3]
+    drawer = drawer + [_box((-0.1, -0.18, 0.25), (0.2, 0.18, 0.26))]
+    start = _views([body, drawer], [(0, 0, 0), (0, 0, 0)])
+    end = _views([body, drawer], [(0, 0, 0), (0.08, 0, 0)])
+    seen = _seen_mesh(tmp_path, start, end, _translation(-0.08))
+    bp, bf = _samples(body)
+    bn = trimesh.util.concatenate(body).face_normals[bf]
+    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08), 0.08)]
+    gt = bottom.sample(5000)
+    covered = {}
+    for up in (None, np.array([0, 0, 1.0])):
+        sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL, up=up)
+        assert sw is not None and sw.length > 0.08
+        assert (sw.n_floor > 0) == (up is not None)
+        both = trimesh.util.concatenate([seen, sw.mesh])
+        covered[up is None] = np.mean(cKDTree(both.sample(40000)).query(gt)[0] < 2.5 * VOXEL)
+        assert np.all(np.abs(sw.mesh.vertices[:, 1]) < 0.2 + 1.5 * VOXEL)
+        assert np.all(sw.mesh.vertices[:, 2] > 0.01 - 1.5 * VOXEL)
+    # of the bottom within 2.5 voxels of the mesh: 0.21 without the floor, 1.00 with it (measured)
+    assert covered[True] < 0.5 and covered[False] > 0.8, covered
+
+
 def test_a_lid_lifted_off_a_pot_gets_no_walls(tmp_path):
     pot = [_box((-0.15, -0.15, 0), (0.15, -0.14, 0.2)), _box((-0.15, 0.14, 0), (0.15, 0.15, 0.2)),
            _box((-0.15, -0.15, 0), (-0.14, 0.15, 0.2)), _box((0.14, -0.15, 0), (0.15, 0.15, 0.2)),
