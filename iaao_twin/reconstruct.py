@@ -22,8 +22,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import gaussians as gs
-from . import (global_align, ground_cap, joint_fit, kinematic_tree, moving_parts, part_labels, part_mesh,
-               part_motion, slide_walls, summary_plot)
+from . import (global_align, ground_cap, hinge_flip, joint_fit, kinematic_tree, moving_parts, part_labels,
+               part_mesh, part_motion, slide_walls, summary_plot)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -228,6 +228,18 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                 motions[k] = r.T
                 notes.append(f"part_{k}: 2D-3D refinement loss {r.loss_before:.4f} -> {r.loss_after:.4f} "
                              f"({'kept' if r.accepted else 'rejected'})")
+    with timer("hinge_flip"):
+        for k in range(1, len(motions)):
+            sel = lab_s == k
+            sel[found[k - 1].idx_start] = True
+            flip = hinge_flip.hinge_flip(motions[k], S.points[sel], S.normals[sel], Q, Qn, Q[lab_e == k],
+                                         S.points[~sel], data["start"].images, data["end"].images,
+                                         np.linalg.inv(G), voxel)
+            if flip is not None:
+                motions[k] = flip.T
+                notes.append(f"part_{k}: its turn's axis ran {flip.axis_rest:.3g} units from the rest of the "
+                             f"object; the same plate turned the other way about an axis {flip.twin_axis_rest:.2g} "
+                             "units from it explains the data too and was kept (see hinge_flip)")
     with timer("kinematic_tree"):
         tree_parents = kinematic_tree.build_tree(S.points, lab_s, motions, voxel)
     with timer("joint_fit"):
