@@ -26,9 +26,10 @@ mesh; the twin's notes say how far it reaches.
 
 With gravity (`up` given) a part that slides horizontally also gets a floor: a drawer under another one
 shows no camera its bottom, inside or out (the cameras look down, and the drawer above covers it), so its
-bottom has no seen end to continue. The continued cells' lowest row, across their span, is marched back
-like the walls, from the part's rearmost surface in each cell (its front's inside) to the walls' end, and
-stops where a view saw through (the built-in storage's two lower drawers: CD-m 9.11 / 6.05 with the walls
+bottom has no seen end to continue. A row of cells across the continued cells' span (the part's own
+bottom's, where it was seen; else the lowest continued cell's) is marched back like the walls, from the
+part's rearmost surface in each cell (its front's inside) to the walls' end, and stops where a view saw
+through (the built-in storage's two lower drawers: CD-m 9.11 / 6.05 with the walls
 alone, 1.69 / 0.47 with the floor). Where a drawer was never seen at its most closed, its
 length is not known: the walls run to the body's back (the storage's middle drawer: 7 cm longer than it).
 """
@@ -184,8 +185,13 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     if up is not None and abs(out @ np.asarray(up, float)) < cfg.horizontal_cos:
         # a floor under the walls: the lowest row of the continued cells, across their span, from the
         # part's rearmost seen surface in each cell (its front's inside) back to the walls' end
+        # where the part's own bottom was seen, the floor continues it at its height (asym_desk's drawer:
+        # a stray column beside it, a base panel labelled with it, reached 5 cm lower, and a floor at the
+        # lowest continued cell went there, CD-m 0.22 -> 0.66)
+        row = _seen_bottom_row(mesh.face_normals[face], s, ij, ci[reach], cj[reach], e1, e2,
+                               np.asarray(up, float), voxel)
         fi, fj, fs = _floor_cells(ci[reach], cj[reach], e1, e2, np.asarray(up, float),
-                                  np.unravel_index(flat[first], shape), s[first], s_end[reach])
+                                  np.unravel_index(flat[first], shape), s[first], s_end[reach], row)
         if len(fi):
             k2 = np.arange(1, max_steps + 1)
             fc = (lo + (np.stack([fi, fj], 1) + 0.5) * voxel) @ np.stack([e1, e2])
@@ -251,10 +257,11 @@ def _vanished(ends: np.ndarray, behind: np.ndarray, part: int, view: StateView, 
     return base > own
 
 
-def _floor_cells(ci, cj, e1, e2, up, all_cells, all_s, s_end):
+def _floor_cells(ci, cj, e1, e2, up, all_cells, all_s, s_end, row: int | None = None):
     """The floor row under continued cells (ci, cj): (rows (f,), columns (f,), s (f,) where each starts).
 
-    The row is the continued cells' lowest along `up`; it spans their extent across it. A floor cell
+    The row is `row` (the seen bottom's), else the continued cells' lowest along `up`; it spans their
+    extent across it. A floor cell
     starts at the part's rearmost sample in it (all_cells (rows, columns) and all_s of every cell's
     rearmost sample), else at the continued cells' median start s_end.
     """
@@ -264,7 +271,8 @@ def _floor_cells(ci, cj, e1, e2, up, all_cells, all_s, s_end):
         return np.zeros(0, int), np.zeros(0, int), np.zeros(0)
     idx = np.stack([ci, cj], 1)
     h = idx[:, a] * np.sign(A[a] @ up)
-    row = int(idx[np.argmin(h), a])
+    if row is None:
+        row = int(idx[np.argmin(h), a])
     other = idx[:, 1 - a]
     span = np.arange(other.min(), other.max() + 1)
     cells = np.zeros((len(span), 2), int)
@@ -277,6 +285,26 @@ def _floor_cells(ci, cj, e1, e2, up, all_cells, all_s, s_end):
     taken = set(zip(ci.tolist(), cj.tolist()))
     keep = np.array([(int(i), int(j)) not in taken for i, j in cells], bool)
     return cells[keep, 0], cells[keep, 1], start[keep]
+
+
+def _seen_bottom_row(normals, s, ij, ci, cj, e1, e2, up, voxel, front_voxels: float = 6.0,
+                     band: float = 0.25, cover: float = 0.5) -> int | None:
+    """The grid row of the part's own bottom where it was seen, else None: its samples (face normals
+    (n, 3), s (n,) along the slide, grid cells ij (n, 2)) on horizontal panels more than front_voxels
+    behind the part's front, in the lowest `band` of the continued cells' (ci, cj) height, across `cover`
+    of their span (their median row)."""
+    A = np.stack([e1, e2])
+    a = int(np.argmax(np.abs(A @ up)))
+    sign = np.sign(A[a] @ up)
+    cells = np.stack([ci, cj], 1)
+    h = cells[:, a] * sign
+    span = cells[:, 1 - a]
+    flat = (np.abs(normals @ up) > 0.9) & (s < s.max() - front_voxels * voxel) \
+        & (ij[:, a] * sign <= h.min() + band * (h.max() - h.min())) \
+        & (ij[:, 1 - a] >= span.min()) & (ij[:, 1 - a] <= span.max())
+    if len(np.unique(ij[flat, 1 - a])) < cover * (span.max() - span.min() + 1):
+        return None
+    return int(np.median(ij[flat, a]))
 
 
 def _sample(mesh, n: int, seed: int):
