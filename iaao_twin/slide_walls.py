@@ -183,11 +183,10 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     back = _hull_cells(ci[reach], cj[reach], shape)
     wall_steps, f_steps = steps, np.zeros(0, int)
     if up is not None and abs(out @ np.asarray(up, float)) < cfg.horizontal_cos:
-        # a floor under the walls: the lowest row of the continued cells, across their span, from the
-        # part's rearmost seen surface in each cell (its front's inside) back to the walls' end
-        # where the part's own bottom was seen, the floor continues it at its height (asym_desk's drawer:
-        # a stray column beside it, a base panel labelled with it, reached 5 cm lower, and a floor at the
-        # lowest continued cell went there, CD-m 0.22 -> 0.66)
+        # a floor under the walls, across their span, from the part's rearmost seen surface in each cell
+        # (its front's inside) back to the walls' end: at the part's own bottom where that was seen, else
+        # at the lowest continued cell (always the lowest, a stray column beside asym_desk's drawer, a
+        # base panel labelled with it, reached 5 cm lower and the floor went there, CD-m 0.22 -> 0.66)
         row = _seen_bottom_row(mesh.face_normals[face], s, ij, ci[reach], cj[reach], e1, e2,
                                np.asarray(up, float), voxel)
         fi, fj, fs = _floor_cells(ci[reach], cj[reach], e1, e2, np.asarray(up, float),
