@@ -70,16 +70,23 @@ def _cabinet():
     return body, drawer
 
 
-def test_a_drawers_hidden_walls_are_continued_to_its_back(tmp_path):
-    # a cabinet open at the front (x = 0.2), 0.4 deep, with a drawer 0.3 long (its back at x = -0.1),
-    # closed at the start and open 8 cm at the end: its outer sides and bottom stay inside the body
-    body, drawer = _cabinet()
+def _drawer_open_8cm(tmp_path, body, drawer):
+    """The drawer closed at the start and slid 8 cm along +x at the end: (its TSDF mesh over both states,
+    body samples (n, 3) and their normals (n, 3), the two StateViews)."""
     start = _views([body, drawer], [(0, 0, 0), (0, 0, 0)])
     end = _views([body, drawer], [(0, 0, 0), (0.08, 0, 0)])
     seen = _seen_mesh(tmp_path, start, end, _translation(-0.08))
     bp, bf = _samples(body)
     bn = trimesh.util.concatenate(body).face_normals[bf]
     views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08), 0.08)]
+    return seen, bp, bn, views
+
+
+def test_a_drawers_hidden_walls_are_continued_to_its_back(tmp_path):
+    # a cabinet open at the front (x = 0.2), 0.4 deep, with a drawer 0.3 long (its back at x = -0.1),
+    # closed at the start and open 8 cm at the end: its outer sides and bottom stay inside the body
+    body, drawer = _cabinet()
+    seen, bp, bn, views = _drawer_open_8cm(tmp_path, body, drawer)
     sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL)
     assert sw is not None
     assert sw.length > 0.08
@@ -102,12 +109,7 @@ def test_a_covered_drawer_gets_a_floor_under_its_walls_with_gravity(tmp_path):
     body, drawer = _cabinet()
     bottom = drawer[3]
     drawer = drawer + [_box((-0.1, -0.18, 0.25), (0.2, 0.18, 0.26))]
-    start = _views([body, drawer], [(0, 0, 0), (0, 0, 0)])
-    end = _views([body, drawer], [(0, 0, 0), (0.08, 0, 0)])
-    seen = _seen_mesh(tmp_path, start, end, _translation(-0.08))
-    bp, bf = _samples(body)
-    bn = trimesh.util.concatenate(body).face_normals[bf]
-    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08), 0.08)]
+    seen, bp, bn, views = _drawer_open_8cm(tmp_path, body, drawer)
     gt = bottom.sample(5000)
     covered = {}
     for up in (None, np.array([0, 0, 1.0])):
