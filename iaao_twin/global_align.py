@@ -55,6 +55,28 @@ def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
     return pc
 
 
+def _correspondences(p, n_src, tree, dst_pts, dst_nrm, max_dist: float, min_cos: float, k: int):
+    """Matches of the moved (n, 3) points p (normals n_src) for point-to-plane ICP: each takes the
+    nearest of its k nearest dst neighbours within max_dist whose normal agrees (cos > min_cos).
+    Returns (sel (s,) indices into p, matched dst points (s, 3), their normals (s, 3), signed plane
+    residuals (s,), Tukey weights (s,)), or None with fewer than 6 matches."""
+    d, j = tree.query(p, k=k, distance_upper_bound=max_dist, workers=-1)
+    d, j = d.reshape(len(p), k), j.reshape(len(p), k)
+    ok = np.isfinite(d)
+    jj = np.where(ok, j, 0)
+    cos = np.einsum("nkc,nc->nk", dst_nrm[jj], n_src)
+    ok &= cos > min_cos
+    first = np.argmax(ok, axis=1)
+    has = ok[np.arange(len(p)), first]
+    if has.sum() < 6:
+        return None
+    sel = np.flatnonzero(has)
+    q, nq = dst_pts[jj[sel, first[sel]]], dst_nrm[jj[sel, first[sel]]]
+    r = np.einsum("nc,nc->n", p[sel] - q, nq)
+    w = np.clip(1 - (r / max_dist) ** 2, 0, None) ** 2  # Tukey biweight
+    return sel, q, nq, r, w
+
+
 def icp(src_pts, src_nrm, dst_pts, dst_nrm, init: np.ndarray, max_dist: float, iters: int = 30,
         min_cos: float = 0.3, tree: cKDTree | None = None, k: int = 4, yaw_only: bool = False,
         fix_z: bool = False) -> np.ndarray:
@@ -73,24 +95,11 @@ def icp(src_pts, src_nrm, dst_pts, dst_nrm, init: np.ndarray, max_dist: float, i
     k = min(k, len(dst_pts))
     for _ in range(iters):
         p = src_pts @ T[:3, :3].T + T[:3, 3]
-        n_src = src_nrm @ T[:3, :3].T
-        d, j = tree.query(p, k=k, distance_upper_bound=max_dist, workers=-1)
-        d, j = d.reshape(len(p), k), j.reshape(len(p), k)
-        ok = np.isfinite(d)
-        jj = np.where(ok, j, 0)
-        cos = np.einsum("nkc,nc->nk", dst_nrm[jj], n_src)
-        ok &= cos > min_cos
-        first = np.argmax(ok, axis=1)
-        has = ok[np.arange(len(p)), first]
-        if has.sum() < 6:
+        m = _correspondences(p, src_nrm @ T[:3, :3].T, tree, dst_pts, dst_nrm, max_dist, min_cos, k)
+        if m is None:
             break
-        sel = np.flatnonzero(has)
-        q = dst_pts[jj[sel, first[sel]]]
-        nq = dst_nrm[jj[sel, first[sel]]]
-        ps = p[sel]
-        r = np.einsum("nc,nc->n", ps - q, nq)
-        w = np.clip(1 - (r / max_dist) ** 2, 0, None) ** 2  # Tukey biweight
-        A = np.concatenate([np.cross(ps, nq), nq], axis=1)
+        sel, q, nq, r, w = m
+        A = np.concatenate([np.cross(p[sel], nq), nq], axis=1)
         cols = ([2, 3, 4] if fix_z else [2, 3, 4, 5]) if yaw_only else list(range(6))
         A = A[:, cols]
         H = (A * w[:, None]).T @ A + 1e-9 * np.eye(len(cols))
@@ -103,6 +112,36 @@ def icp(src_pts, src_nrm, dst_pts, dst_nrm, init: np.ndarray, max_dist: float, i
         if np.linalg.norm(x) < 1e-6:
             break
     return T
+
+
+def icp_params(src_pts, src_nrm, dst_pts, dst_nrm, motion, x0: np.ndarray, max_dist: float, iters: int = 30,
+               min_cos: float = 0.3, tree: cKDTree | None = None, k: int = 4, step: float = 1e-6) -> np.ndarray:
+    """Point-to-plane ICP over a family of motions: `motion(x)` maps a parameter vector (d,) to a (4, 4)
+    src -> dst transform (a turn about a vertical axis, a horizontal slide). Gauss-Newton from x0 with a
+    forward-difference Jacobian; correspondences and weights as in `icp`. Returns the parameters (d,)."""
+    x = np.asarray(x0, dtype=float).copy()
+    tree = tree if tree is not None else cKDTree(dst_pts)
+    src_pts, src_nrm = np.asarray(src_pts, float), np.asarray(src_nrm, float)
+    k = min(k, len(dst_pts))
+    for _ in range(iters):
+        T = motion(x)
+        p = src_pts @ T[:3, :3].T + T[:3, 3]
+        m = _correspondences(p, src_nrm @ T[:3, :3].T, tree, dst_pts, dst_nrm, max_dist, min_cos, k)
+        if m is None:
+            break
+        sel, q, nq, r, w = m
+        A = np.empty((len(sel), len(x)))
+        for i in range(len(x)):
+            e = np.zeros_like(x)
+            e[i] = step
+            Ti = motion(x + e)
+            A[:, i] = np.einsum("nc,nc->n", (src_pts[sel] @ Ti[:3, :3].T + Ti[:3, 3] - p[sel]) / step, nq)
+        H = (A * w[:, None]).T @ A + 1e-9 * np.eye(len(x))
+        dx = np.linalg.solve(H, -(A * w[:, None]).T @ r)
+        x += dx
+        if np.linalg.norm(dx) < 1e-6:
+            break
+    return x
 
 
 def fpfh_features(points: np.ndarray, normals: np.ndarray, voxel: float) -> np.ndarray:

@@ -22,7 +22,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import gaussians as gs
-from . import (global_align, ground_cap, hinge_flip, joint_fit, kinematic_tree, moving_parts, part_labels,
+from . import (axis_snap, global_align, ground_cap, hinge_flip, joint_fit, kinematic_tree, moving_parts, part_labels,
                part_mesh, part_motion, slide_walls, summary_plot)
 from .capture_format import Capture, load_capture
 from .errors import UserError
@@ -55,6 +55,9 @@ class ReconstructConfig:
     refine_2d3d: bool = field(default=False, metadata={
         "help": "refine each part's motion against the other state's depth/mask/colour images (torch); "
                 "off by default: measured to loosen ICP's fit on clean SAPIEN captures"})
+    axis_snap: bool = field(default=True, metadata={
+        "help": "with gravity, joint axes within 10 deg of vertical or horizontal are refitted along it "
+                "when that keeps 0.99 of the points the free fit matches (--no-axis-snap keeps the free fits)"})
     seed: int = field(default=0, metadata={"help": "random seed (subsampling, RANSAC)"})
     json: bool = field(default=False, metadata={"help": "print a machine-readable summary (JSON)"})
     progress: bool = field(default=True, metadata={"help": "show progress bars"})
@@ -242,6 +245,9 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                              "units from it explains the data too and was kept (see hinge_flip)")
     with timer("kinematic_tree"):
         tree_parents = kinematic_tree.build_tree(S.points, lab_s, motions, voxel)
+    with timer("axis_snap"):
+        if cfg.gravity and cfg.axis_snap:
+            _snap_axes(S.points, S.normals, lab_s, Q, Qn, motions, tree_parents, voxel, notes)
     with timer("joint_fit"):
         joints, part_names = _fit_joints(S.points, S.normals, lab_s, Q, Qn, lab_e, motions, tree_parents, voxel,
                                          (data["end"].images, np.linalg.inv(G), margin),
@@ -512,6 +518,29 @@ def part_label(model: joint_fit.JointModel, points: np.ndarray) -> str:
         return "door"
     zmid = np.median(points[:, 2])
     return "lid" if model.origin[2] <= zmid else "door"
+
+
+def _snap_axes(P, Pn, lab_s, Q, Qn, motions, parents, voxel: float, notes: list[str]) -> None:
+    """Refit each part's motion in place with its joint axis along world z or in the horizontal plane
+    where the data agree as well (axis_snap); parents before their children, whose axes are fitted
+    relative to them."""
+    def depth(k: int) -> int:
+        return 0 if parents[k] <= 0 else 1 + depth(parents[k])
+
+    tree_q = cKDTree(Q)
+    for k in sorted(range(1, len(motions)), key=depth):
+        sel = lab_s == k
+        if not sel.any():
+            continue
+        snap = axis_snap.snap_axis(motions[k], motions[max(parents[k], 0)], P[sel], Pn[sel], Q, Qn, voxel,
+                                   np.array([0.0, 0.0, 1.0]), tree=tree_q)
+        if snap is None:
+            continue
+        motions[k] = snap.T
+        if snap.tilt_deg >= 1.0:
+            notes.append(f"part_{k}: its axis refitted {snap.kind}, {snap.tilt_deg:.1f} deg from the free fit's "
+                         f"(points on the other state's surface {snap.matched_free:.3f} -> "
+                         f"{snap.matched_snap:.3f}; --no-axis-snap keeps the free fit)")
 
 
 def _fit_joints(P, Pn, lab_s, Q, Qn, lab_e, motions, parents, voxel, end_view, cfg, notes):
