@@ -60,6 +60,7 @@ class SlideWallsConfig:
     max_ran_out: float = 0.25  # ... and at most this fraction of those may run out of the body
     samples_per_voxel_area: float = 4.0  # surface samples of the part per voxel area (its cross-section)
     horizontal_cos: float = 0.3  # with `up`: a slide this close to horizontal gets a floor under its walls
+    min_back_share: float = 0.1  # the part's own back: a panel holding this share of its surface across the slide
 
 
 @dataclass
@@ -175,10 +176,10 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     # the walls end together: at the part's own panel across them behind their seen ends (a drawer's
     # back, seen from above), else at the median of the reaching columns' ends
     s_back = float(np.median(s_end[reach] - length[reach] * voxel))
-    if across.any():
-        s_own = float(np.quantile(s[across], 0.01))
-        if s_own < np.median(s_end[reach]) - cfg.min_length_voxels * voxel:
-            s_back = max(s_back, s_own)
+    s_own = _own_back(s[across], float(np.median(s_end[reach])) - cfg.min_length_voxels * voxel, voxel,
+                      cfg.min_back_share)
+    if s_own is not None:
+        s_back = max(s_back, s_own)
     steps = np.clip(np.floor((s_end - s_back) / voxel + 1e-6), 0, length).astype(int) * reach
     back = _hull_cells(ci[reach], cj[reach], shape)
     wall_steps, f_steps = steps, np.zeros(0, int)
@@ -320,6 +321,25 @@ def _colors(mesh):
     if vc is None or len(vc) != len(mesh.vertices):
         return None
     return np.asarray(vc).astype(np.uint8)
+
+
+def _own_back(s_across: np.ndarray, before: float, voxel: float, share: float) -> float | None:
+    """Where the part's own back lies along the slide, or None: the densest slab (3 voxels thick) of its
+    surface samples across the slide (positions s_across (n,) along it) behind `before`, when that slab
+    holds `share` of them (a panel, not stray pieces: under depth noise 4 % of asym_desk's drawer's
+    across-facing surface lay behind its seen ends, spread over 17 cm, and its walls stopped 25 cm short).
+    Returns the slab's rearmost position (1 % quantile)."""
+    behind = s_across[s_across < before]
+    if len(behind) < share * max(len(s_across), 1):
+        return None
+    b = np.floor(behind / voxel).astype(int)
+    counts = np.bincount(b - b.min())
+    dense = np.convolve(counts, np.ones(3, int), mode="same")
+    centre = (int(np.argmax(dense)) + b.min() + 0.5) * voxel
+    slab = behind[np.abs(behind - centre) <= 1.5 * voxel]
+    if len(slab) < share * len(s_across):
+        return None
+    return float(np.quantile(slab, 0.01))
 
 
 def _hull_cells(ci: np.ndarray, cj: np.ndarray, shape: tuple[int, int]) -> np.ndarray:

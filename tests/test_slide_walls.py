@@ -146,3 +146,14 @@ def _translation(t, axis=0):
     T = np.eye(4)
     T[axis, 3] = t
     return T
+
+
+def test_a_drawers_own_back_is_a_panel_not_stray_pieces():
+    from iaao_twin.slide_walls import _own_back
+
+    rng = np.random.default_rng(0)
+    front = 0.30 + 0.001 * rng.standard_normal(1000)
+    back = -0.20 + 0.001 * rng.standard_normal(400)
+    stray = rng.uniform(-0.10, 0.10, 60)  # pieces of the body labelled with the drawer, spread out
+    assert abs(_own_back(np.r_[front, back, stray], 0.1, 0.008, 0.1) - (-0.20)) < 0.005
+    assert _own_back(np.r_[front, stray], 0.2, 0.008, 0.1) is None
