@@ -5,11 +5,11 @@ its own axis."""
 from __future__ import annotations
 
 import numpy as np
-import trimesh
 
 from iaao_twin import joint_fit
 from iaao_twin.axis_snap import snap_axis
 from iaao_twin.part_motion import rotation_about
+from test_export_fixtures import box_between, surface_samples
 
 VOXEL = 0.008
 UP = np.array([0.0, 0.0, 1.0])
@@ -18,28 +18,18 @@ DOOR = ((0.2, -0.18, 0.02), (0.22, 0.18, 0.38))
 HINGE = np.array([0.21, -0.18, 0.0])  # the door's edge at y = -0.18
 
 
-def _box(lo, hi):
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    m = trimesh.creation.box(hi - lo)
-    m.apply_translation((lo + hi) / 2)
-    return m
-
-
-def _surface(mesh, n):
-    p, f = mesh.sample(n, return_index=True)
-    return p, mesh.face_normals[f]
 
 
 def _scene(part, motion):
     """The part's start points and normals, and the end state (body + moved part) in the start world."""
-    P, Pn = _surface(part, 6000)
-    B, Bn = _surface(_box(*BODY), 12000)
-    Qp, Qpn = _surface(part.copy().apply_transform(motion), 6000)
+    P, Pn = surface_samples([part], 6000)
+    B, Bn = surface_samples([box_between(*BODY)], 12000)
+    Qp, Qpn = surface_samples([part.copy().apply_transform(motion)], 6000)
     return P, Pn, np.concatenate([B, Qp]), np.concatenate([Bn, Qpn])
 
 
 def test_a_door_tilted_within_its_plane_turns_about_a_vertical_hinge_again():
-    door = _box(*DOOR)
+    door = box_between(*DOOR)
     opened = rotation_about(UP, HINGE, np.radians(50))
     P, Pn, Q, Qn = _scene(door, opened)
     # the free fit's mistake: the plate turned 4 degrees about its own normal, its face still on the end's
@@ -58,7 +48,7 @@ def test_a_door_tilted_within_its_plane_turns_about_a_vertical_hinge_again():
 
 
 def test_a_hinge_that_is_really_tilted_keeps_its_axis():
-    door = _box(*DOOR)
+    door = box_between(*DOOR)
     axis = rotation_about(np.array([0.0, 1.0, 0.0]), np.zeros(3), np.radians(6))[:3, :3] @ UP
     opened = rotation_about(axis, HINGE, np.radians(50))
     P, Pn, Q, Qn = _scene(door, opened)
@@ -66,7 +56,7 @@ def test_a_hinge_that_is_really_tilted_keeps_its_axis():
 
 
 def test_a_drawer_slides_level():
-    drawer = _box((0.05, -0.15, 0.05), (0.25, 0.15, 0.15))
+    drawer = box_between((0.05, -0.15, 0.05), (0.25, 0.15, 0.15))
     pulled = np.eye(4)
     pulled[:3, 3] = [0.2, 0.0, 0.0]
     P, Pn, Q, Qn = _scene(drawer, pulled)

@@ -1,4 +1,5 @@
-"""Twins built directly from trimesh boxes, shared by the export and verify tests (no capture needed)."""
+"""Twins built directly from trimesh boxes, shared by the export and verify tests (no capture needed), and
+the box and surface-sample helpers that the reconstruction-stage tests build their scenes from."""
 
 from __future__ import annotations
 
@@ -18,6 +19,19 @@ def box(centre, extents) -> trimesh.Trimesh:
     m = trimesh.creation.box(extents=extents)
     m.apply_translation(centre)
     return m
+
+
+def box_between(lo, hi) -> trimesh.Trimesh:
+    """The axis-aligned box with opposite corners lo (3,) and hi (3,)."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    return box((lo + hi) / 2, hi - lo)
+
+
+def surface_samples(meshes, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """n area-weighted points on the union of meshes and their faces' normals: ((n, 3), (n, 3))."""
+    m = trimesh.util.concatenate(meshes)
+    p, f = m.sample(n, return_index=True)
+    return p, m.face_normals[f]
 
 
 def box_cabinet_meshes() -> dict[str, trimesh.Trimesh]:

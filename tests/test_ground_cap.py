@@ -8,16 +8,14 @@ import trimesh
 from iaao_twin.cameras import backproject
 from iaao_twin.gaussians import StateImages
 from iaao_twin.ground_cap import ground_cap
+from test_export_fixtures import box_between
 from test_masks import K, render, ring_poses
 
 VOXEL = 0.01
 
 
 def _box(lo, hi):
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    m = trimesh.creation.box(hi - lo)
-    m.apply_translation((lo + hi) / 2)
-    return (m, (150, 120, 90))
+    return box_between(lo, hi), (150, 120, 90)
 
 
 def _observe(meshes, n_views=12):

@@ -4,12 +4,12 @@ its hinge, which runs along the body; a door already turning about its hinge is 
 from __future__ import annotations
 
 import numpy as np
-import trimesh
 
 from iaao_twin import joint_fit
 from iaao_twin.gaussians import StateImages
 from iaao_twin.hinge_flip import hinge_flip
 from iaao_twin.part_motion import rotation_about
+from test_export_fixtures import box_between, surface_samples
 from test_masks import render, ring_poses
 
 W = H = 128
@@ -19,12 +19,6 @@ HINGE = np.array([0.21, 0.0, 0.02])  # the door's bottom edge, along y
 OPEN = rotation_about(np.array([0.0, 1.0, 0.0]), HINGE, np.radians(70))  # the top swings out and down
 
 
-def _box(lo, hi):
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    m = trimesh.creation.box(hi - lo)
-    m.apply_translation((lo + hi) / 2)
-    return m
-
 
 def _images(meshes):
     views = [render([(m, (150, 150, 150)) for m in meshes], T, K, W, H) for T in ring_poses(12, 1.4, 0.9)]
@@ -33,19 +27,14 @@ def _images(meshes):
                        T_world_cam_gl=np.stack([v.T_world_cam_gl for v in views]))
 
 
-def _surface(meshes, n):
-    m = trimesh.util.concatenate(meshes)
-    p, f = m.sample(n, return_index=True)
-    return p, m.face_normals[f]
-
 
 def test_a_doors_twin_motion_gives_way_to_its_hinge():
-    body = [_box((-0.2, -0.2, 0), (0.2, 0.2, 0.4))]
-    door = _box((0.2, -0.18, 0.02), (0.22, 0.18, 0.38))
+    body = [box_between((-0.2, -0.2, 0), (0.2, 0.2, 0.4))]
+    door = box_between((0.2, -0.18, 0.02), (0.22, 0.18, 0.38))
     opened = door.copy().apply_transform(OPEN)
-    P, Pn = _surface([door], 6000)
-    Q_door, Qn_door = _surface([opened], 6000)
-    B, Bn = _surface(body, 12000)
+    P, Pn = surface_samples([door], 6000)
+    Q_door, Qn_door = surface_samples([opened], 6000)
+    B, Bn = surface_samples(body, 12000)
     Q, Qn = np.concatenate([B, Q_door]), np.concatenate([Bn, Qn_door])
     start, end = _images(body + [door]), _images(body + [opened])
     # the twin: the plate turned the other way, 110 degrees about its centre line, lands on itself

@@ -18,26 +18,21 @@ from iaao_twin.cameras import backproject, look_at_gl
 from iaao_twin.capture_format import load_capture, save_depth_png, save_transforms
 from iaao_twin.fsutil import write_json
 from iaao_twin.joints import Joint, joint_transform
+from test_export_fixtures import box_between
 
-
-def _box(lo, hi) -> trimesh.Trimesh:
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    m = trimesh.creation.box(extents=hi - lo)
-    m.apply_translation((lo + hi) / 2)
-    return m
 
 
 def cabinet_parts() -> tuple[dict[str, list[trimesh.Trimesh]], dict[str, np.ndarray]]:
     """Boxes per part (body, door, drawer) in the closed pose, and a base colour per part."""
     t = 0.02
-    body = [_box([-0.25, -0.3, 0], [0.25, 0.3, t]), _box([-0.25, -0.3, 0.8 - t], [0.25, 0.3, 0.8]),
-            _box([-0.25, -0.3, 0], [0.25, -0.3 + t, 0.8]), _box([-0.25, 0.3 - t, 0], [0.25, 0.3, 0.8]),
-            _box([-0.25, -0.3, 0], [-0.25 + t, 0.3, 0.8]), _box([-0.25, -0.3, 0.34], [0.25, 0.3, 0.36]),
-            _box([-0.15, -0.35, 0], [0.15, -0.3, 0.1])]  # a foot on one side: the base is not symmetric
-    door = [_box([0.25, -0.3, 0.36], [0.27, 0.3, 0.8]), _box([0.27, 0.2, 0.5], [0.3, 0.24, 0.7])]
-    drawer = [_box([0.25, -0.28, 0.02], [0.27, 0.28, 0.33]), _box([-0.2, -0.28, 0.02], [0.25, 0.28, 0.04]),
-              _box([-0.2, -0.28, 0.02], [0.25, -0.26, 0.3]), _box([-0.2, 0.26, 0.02], [0.25, 0.28, 0.3]),
-              _box([-0.2, -0.28, 0.02], [-0.18, 0.28, 0.3]), _box([0.27, -0.08, 0.16], [0.3, 0.08, 0.2])]
+    body = [box_between([-0.25, -0.3, 0], [0.25, 0.3, t]), box_between([-0.25, -0.3, 0.8 - t], [0.25, 0.3, 0.8]),
+            box_between([-0.25, -0.3, 0], [0.25, -0.3 + t, 0.8]), box_between([-0.25, 0.3 - t, 0], [0.25, 0.3, 0.8]),
+            box_between([-0.25, -0.3, 0], [-0.25 + t, 0.3, 0.8]), box_between([-0.25, -0.3, 0.34], [0.25, 0.3, 0.36]),
+            box_between([-0.15, -0.35, 0], [0.15, -0.3, 0.1])]  # a foot on one side: the base is not symmetric
+    door = [box_between([0.25, -0.3, 0.36], [0.27, 0.3, 0.8]), box_between([0.27, 0.2, 0.5], [0.3, 0.24, 0.7])]
+    drawer = [box_between([0.25, -0.28, 0.02], [0.27, 0.28, 0.33]), box_between([-0.2, -0.28, 0.02], [0.25, 0.28, 0.04]),
+              box_between([-0.2, -0.28, 0.02], [0.25, -0.26, 0.3]), box_between([-0.2, 0.26, 0.02], [0.25, 0.28, 0.3]),
+              box_between([-0.2, -0.28, 0.02], [-0.18, 0.28, 0.3]), box_between([0.27, -0.08, 0.16], [0.3, 0.08, 0.2])]
     colours = {"body": np.array([0.75, 0.7, 0.6]), "door": np.array([0.8, 0.25, 0.2]),
                "drawer": np.array([0.2, 0.35, 0.8])}
     return {"body": body, "door": door, "drawer": drawer}, colours
@@ -49,8 +44,8 @@ def cabinet_joints(door_rad: float, drawer_m: float) -> list[Joint]:
 
 
 def laptop_parts():
-    base = [_box([-0.3, -0.2, 0], [0.3, 0.2, 0.03]), _box([-0.25, -0.15, 0.03], [0.25, 0.1, 0.035])]
-    lid = [_box([-0.3, 0.19, 0.03], [0.3, 0.21, 0.43]), _box([-0.25, 0.185, 0.08], [0.25, 0.19, 0.38])]
+    base = [box_between([-0.3, -0.2, 0], [0.3, 0.2, 0.03]), box_between([-0.25, -0.15, 0.03], [0.25, 0.1, 0.035])]
+    lid = [box_between([-0.3, 0.19, 0.03], [0.3, 0.21, 0.43]), box_between([-0.25, 0.185, 0.08], [0.25, 0.19, 0.38])]
     return {"base": base, "lid": lid}, {"base": np.array([0.5, 0.5, 0.55]), "lid": np.array([0.3, 0.6, 0.4])}
 
 

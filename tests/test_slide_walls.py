@@ -9,18 +9,13 @@ from scipy.spatial import cKDTree
 
 from iaao_twin.gaussians import StateImages
 from iaao_twin.slide_walls import StateView, slide_walls
+from test_export_fixtures import box_between
 from test_masks import render, ring_poses, write_capture
 
 VOXEL = 0.01
 W = H = 160
 K = np.array([[150.0, 0, W / 2], [0, 150.0, H / 2], [0, 0, 1]])
 
-
-def _box(lo, hi):
-    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
-    m = trimesh.creation.box(hi - lo)
-    m.apply_translation((lo + hi) / 2)
-    return m
 
 
 def _moved(meshes, t):
@@ -61,12 +56,12 @@ def _samples(meshes, n=20000):
 
 def _cabinet():
     """(body panels, drawer panels at its start place)."""
-    body = [_box((-0.2, -0.2, 0), (0.2, -0.19, 0.3)), _box((-0.2, 0.19, 0), (0.2, 0.2, 0.3)),
-            _box((-0.2, -0.2, 0), (-0.19, 0.2, 0.3)), _box((-0.2, -0.2, 0), (0.2, 0.2, 0.02)),
-            _box((-0.2, -0.2, 0.27), (0.2, 0.2, 0.28))]
-    drawer = [_box((0.2, -0.2, 0.01), (0.22, 0.2, 0.28)), _box((-0.1, -0.18, 0.04), (0.2, -0.17, 0.26)),
-              _box((-0.1, 0.17, 0.04), (0.2, 0.18, 0.26)), _box((-0.1, -0.18, 0.04), (0.2, 0.18, 0.05)),
-              _box((-0.1, -0.18, 0.04), (-0.09, 0.18, 0.26))]
+    body = [box_between((-0.2, -0.2, 0), (0.2, -0.19, 0.3)), box_between((-0.2, 0.19, 0), (0.2, 0.2, 0.3)),
+            box_between((-0.2, -0.2, 0), (-0.19, 0.2, 0.3)), box_between((-0.2, -0.2, 0), (0.2, 0.2, 0.02)),
+            box_between((-0.2, -0.2, 0.27), (0.2, 0.2, 0.28))]
+    drawer = [box_between((0.2, -0.2, 0.01), (0.22, 0.2, 0.28)), box_between((-0.1, -0.18, 0.04), (0.2, -0.17, 0.26)),
+              box_between((-0.1, 0.17, 0.04), (0.2, 0.18, 0.26)), box_between((-0.1, -0.18, 0.04), (0.2, 0.18, 0.05)),
+              box_between((-0.1, -0.18, 0.04), (-0.09, 0.18, 0.26))]
     return body, drawer
 
 
@@ -108,7 +103,7 @@ def test_a_covered_drawer_gets_a_floor_under_its_walls_with_gravity(tmp_path):
     # continued but nothing says the bottom is there, unless gravity says which way is down
     body, drawer = _cabinet()
     bottom = drawer[3]
-    drawer = drawer + [_box((-0.1, -0.18, 0.25), (0.2, 0.18, 0.26))]
+    drawer = drawer + [box_between((-0.1, -0.18, 0.25), (0.2, 0.18, 0.26))]
     seen, bp, bn, views = _drawer_open_8cm(tmp_path, body, drawer)
     gt = bottom.sample(5000)
     covered = {}
@@ -125,12 +120,12 @@ def test_a_covered_drawer_gets_a_floor_under_its_walls_with_gravity(tmp_path):
 
 
 def test_a_lid_lifted_off_a_pot_gets_no_walls(tmp_path):
-    pot = [_box((-0.15, -0.15, 0), (0.15, -0.14, 0.2)), _box((-0.15, 0.14, 0), (0.15, 0.15, 0.2)),
-           _box((-0.15, -0.15, 0), (-0.14, 0.15, 0.2)), _box((0.14, -0.15, 0), (0.15, 0.15, 0.2)),
-           _box((-0.15, -0.15, 0), (0.15, 0.15, 0.01))]
-    lid = [_box((-0.16, -0.16, 0.2), (0.16, 0.16, 0.215)), _box((-0.16, -0.16, 0.17), (-0.15, 0.16, 0.2)),
-           _box((0.15, -0.16, 0.17), (0.16, 0.16, 0.2)), _box((-0.16, -0.16, 0.17), (0.16, -0.15, 0.2)),
-           _box((-0.16, 0.15, 0.17), (0.16, 0.16, 0.2))]  # a plate with a rim over the pot's walls
+    pot = [box_between((-0.15, -0.15, 0), (0.15, -0.14, 0.2)), box_between((-0.15, 0.14, 0), (0.15, 0.15, 0.2)),
+           box_between((-0.15, -0.15, 0), (-0.14, 0.15, 0.2)), box_between((0.14, -0.15, 0), (0.15, 0.15, 0.2)),
+           box_between((-0.15, -0.15, 0), (0.15, 0.15, 0.01))]
+    lid = [box_between((-0.16, -0.16, 0.2), (0.16, 0.16, 0.215)), box_between((-0.16, -0.16, 0.17), (-0.15, 0.16, 0.2)),
+           box_between((0.15, -0.16, 0.17), (0.16, 0.16, 0.2)), box_between((-0.16, -0.16, 0.17), (0.16, -0.15, 0.2)),
+           box_between((-0.16, 0.15, 0.17), (0.16, 0.16, 0.2))]  # a plate with a rim over the pot's walls
     start = _views([pot, lid], [(0, 0, 0), (0, 0, 0)])
     end = _views([pot, lid], [(0, 0, 0), (0, 0, 0.08)])
     seen = _seen_mesh(tmp_path, start, end, _translation(-0.08, axis=2))
