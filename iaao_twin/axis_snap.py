@@ -22,7 +22,7 @@ from scipy.spatial import cKDTree
 
 from . import joint_fit, part_motion
 from .global_align import icp_params
-from .joints import joint_transform, transform_points
+from .joints import joint_transform, perpendicular_basis, transform_points
 
 
 @dataclass
@@ -45,13 +45,6 @@ class Snap:
     matched_snap: float
 
 
-def _basis(a: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Two unit vectors (3,) completing the unit (3,) a to an orthonormal basis."""
-    e1 = np.cross(a, [1.0, 0.0, 0.0] if abs(a[0]) < 0.9 else [0.0, 1.0, 0.0])
-    e1 /= np.linalg.norm(e1)
-    return e1, np.cross(a, e1)
-
-
 def _families(model: joint_fit.JointModel, rel: np.ndarray, centre: np.ndarray, up: np.ndarray,
               max_tilt: float, screw: bool):
     """(kind, tilt_deg, motion(x) -> (4, 4) relative to the parent, x0) for each gravity-aligned family
@@ -64,7 +57,7 @@ def _families(model: joint_fit.JointModel, rel: np.ndarray, centre: np.ndarray, 
         _, o, theta, slide = joint_fit.revolute_from_transform(rel, centre)
         if tilt_v < max_tilt:
             a = up * np.sign(cos_up)
-            e1, e2 = _basis(a)
+            e1, e2 = perpendicular_basis(a)
 
             def turn(x, a=a, e1=e1, e2=e2):
                 T = joint_transform("revolute", o + x[0] * e1 + x[1] * e2, a, x[2])
@@ -90,7 +83,7 @@ def _families(model: joint_fit.JointModel, rel: np.ndarray, centre: np.ndarray, 
             out.append(("vertical", tilt_v, lambda x: joint_transform("prismatic", centre, up, x[0]),
                         np.array([float(t @ up)])))
         if 90.0 - tilt_v < max_tilt:
-            e1, e2 = _basis(up)
+            e1, e2 = perpendicular_basis(up)
 
             def slide_h(x, e1=e1, e2=e2):
                 T = np.eye(4)

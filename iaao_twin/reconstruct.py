@@ -532,7 +532,7 @@ def _snap_axes(P, Pn, lab_s, Q, Qn, motions, parents, voxel: float, notes: list[
         sel = lab_s == k
         if not sel.any():
             continue
-        snap = axis_snap.snap_axis(motions[k], motions[max(parents[k], 0)], P[sel], Pn[sel], Q, Qn, voxel,
+        snap = axis_snap.snap_axis(motions[k], motions[parents[k]], P[sel], Pn[sel], Q, Qn, voxel,
                                    np.array([0.0, 0.0, 1.0]), tree=tree_q)
         if snap is None:
             continue

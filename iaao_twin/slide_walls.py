@@ -43,7 +43,7 @@ from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
 from .gaussians import StateImages
-from .joints import transform_points
+from .joints import perpendicular_basis, transform_points
 from .moving_parts import pixels, visibility_votes
 
 
@@ -105,9 +105,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     out = d if (X.mean(0) - np.median(B, 0)) @ d >= 0 else -d
     offsets = np.array([v.offset * (d @ out) for v in views])  # along out
     closed, opened = float(offsets.min()), views[int(np.argmax(offsets))]
-    e1 = np.cross(out, [1.0, 0, 0] if abs(out[0]) < 0.9 else [0, 1.0, 0])
-    e1 /= np.linalg.norm(e1)
-    e2 = np.cross(out, e1)
+    e1, e2 = perpendicular_basis(out)
     s = X @ out
     uv = np.stack([X @ e1, X @ e2], 1)
     lo = uv.min(0) - voxel
