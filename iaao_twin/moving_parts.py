@@ -211,7 +211,8 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
     parts: list[MovingPart] = []
     size = float(np.linalg.norm(np.ptp(np.concatenate([ps, qe]), axis=0)))
     rng = np.random.default_rng(0)
-    tree_all, tree_moved = cKDTree(qe), cKDTree(qe[rem_e])
+    # both states' surfaces and moved points, for telling a found part's leftovers from a new part
+    trees = (cKDTree(ps), cKDTree(ps[rem_s])), (cKDTree(qe), cKDTree(qe[rem_e]))
     rounds = 0
     while (len(parts) < max_parts and rounds < max_parts + 4 and len(rem_s) >= min_points
            and len(rem_e) >= min_points):
@@ -247,7 +248,7 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             continue
         same = _same_motion(parts, T, ps[S], tau)
         if same is None:
-            same = _explained_by(parts, ps[S], ns[S], tree_moved, tree_all, ne, tau)
+            same = _explained_by(parts, (ps[S], ns[S]), (qe[E], ne[E]), trees, (ns, ne), tau)
         if same is not None:  # leftovers of a part found before (its rim, next to its hinge): merge them
             p = parts[same]
             p.idx_start, p.idx_end = np.union1d(p.idx_start, S), np.union1d(p.idx_end, E)
@@ -292,23 +293,31 @@ def _subsample(idx: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
     return idx if len(idx) <= n else np.sort(rng.choice(idx, n, replace=False))
 
 
-def _explained_by(parts: list[MovingPart], pts: np.ndarray, nrm: np.ndarray, tree_moved: cKDTree,
-                  tree_all: cKDTree, qn: np.ndarray, tau: float, frac: float = 0.5) -> int | None:
-    """Index of a found part whose motion already explains more than `frac` of the (n, 3) start points
-    (normals (n, 3)), else None: such points are no evidence of another part. Explained: within 2 tau of a
-    moved end point (tree_moved; a laptop lid's rim lands 63% of its points there, none within tau), or on
-    the end surface, moved or not, within tau with normals agreeing (tree_all, its normals qn (m, 3)): a
-    drawer's side wall slides onto itself, and leftovers of 12085's and 40147's drawers had become extra
-    parts moving twice as far. (Not "within 2 tau of any end point": that merged asym_desk's drawer into its
-    door.)"""
+def _explained_by(parts: list[MovingPart], start: tuple, end: tuple, trees: tuple, normals: tuple,
+                  tau: float, frac: float = 0.5) -> int | None:
+    """Index of a found part whose motion already explains more than `frac` of a candidate's points, on
+    average over the two states, else None: such points are no evidence of another part.
+
+    start / end : the candidate's (points (n, 3), normals (n, 3)) in each state; trees : per state (all
+    points, moved points) cKDTrees; normals : per state the normals of all points. A start point is
+    explained when the part's motion puts it within 2 tau of a moved end point (a laptop lid's rim lands
+    63% of its points there, none within tau), or on the end surface, moved or not, within tau with normals
+    agreeing (a drawer's side wall slides onto itself, and leftovers of 12085's and 40147's drawers had
+    become extra parts moving twice as far); an end point likewise under the inverse motion. Both states,
+    not the start alone: under depth noise asym_desk's door puts 0.51 of its drawer's start points within
+    2 tau of moved end points, but only 0.22 of the drawer's end points come back near moved start points
+    (a leftover of the door: 0.73 and 0.48)."""
     best, best_f = None, frac
     for k, p in enumerate(parts):
-        X, Xn = transform_points(p.T, pts), nrm @ p.T[:3, :3].T
-        d, _ = tree_moved.query(X, distance_upper_bound=2 * tau, workers=-1)
-        f = max(float(np.mean(np.isfinite(d))),
-                float(np.mean(part_motion.matched(X, Xn, tree_all, qn, tau, min_cos=0.5))))
-        if f > best_f:
-            best, best_f = k, f
+        f = []
+        for (X, Xn), (tree_all, tree_moved), qn, T in ((start, trees[1], normals[1], p.T),
+                                                         (end, trees[0], normals[0], np.linalg.inv(p.T))):
+            Y, Yn = transform_points(T, X), Xn @ T[:3, :3].T
+            d, _ = tree_moved.query(Y, distance_upper_bound=2 * tau, workers=-1)
+            f.append(max(float(np.mean(np.isfinite(d))),
+                         float(np.mean(part_motion.matched(Y, Yn, tree_all, qn, tau, min_cos=0.5)))))
+        if np.mean(f) > best_f:
+            best, best_f = k, float(np.mean(f))
     return best
 
 
