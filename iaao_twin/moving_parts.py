@@ -247,12 +247,14 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
         if len(S) < min_points or len(E) < min_points:
             continue
         same = _same_motion(parts, T, ps[S], tau)
-        if same is None:
-            same = _explained_by(parts, (ps[S], ns[S]), (qe[E], ne[E]), trees, (ns, ne), tau)
-        if same is not None:  # leftovers of a part found before (its rim, next to its hinge): merge them
-            p = parts[same]
-            p.idx_start, p.idx_end = np.union1d(p.idx_start, S), np.union1d(p.idx_end, E)
-            p.score += int(score)
+        owners = (same, same) if same is not None else _explained_by(
+            parts, (ps[S], ns[S]), (qe[E], ne[E]), trees, (ns, ne), tau)
+        if owners is not None:  # leftovers of parts found before (a rim, a hinge's fringe): merge them
+            ks, ke = owners
+            parts[ks].idx_start = np.union1d(parts[ks].idx_start, S)
+            parts[ke].idx_end = np.union1d(parts[ke].idx_end, E)
+            parts[ks].score += len(S)
+            parts[ke].score += len(E)
         else:
             parts.append(MovingPart(T, S, E, int(score)))
         rem_s, rem_e = np.setdiff1d(rem_s, S), np.setdiff1d(rem_e, E)
@@ -294,31 +296,38 @@ def _subsample(idx: np.ndarray, n: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def _explained_by(parts: list[MovingPart], start: tuple, end: tuple, trees: tuple, normals: tuple,
-                  tau: float, frac: float = 0.5) -> int | None:
-    """Index of a found part whose motion already explains more than `frac` of a candidate's points, on
-    average over the two states, else None: such points are no evidence of another part.
+                  tau: float, frac: float = 0.5) -> tuple[int, int] | None:
+    """The found parts (owner of the start points, owner of the end points) whose motions already explain
+    a candidate's points, else None: such points are no evidence of another part.
 
     start / end : the candidate's (points (n, 3), normals (n, 3)) in each state; trees : per state (all
     points, moved points) cKDTrees; normals : per state the normals of all points. A start point is
     explained when the part's motion puts it within 2 tau of a moved end point (a laptop lid's rim lands
     63% of its points there, none within tau), or on the end surface, moved or not, within tau with normals
     agreeing (a drawer's side wall slides onto itself, and leftovers of 12085's and 40147's drawers had
-    become extra parts moving twice as far); an end point likewise under the inverse motion. Both states,
-    not the start alone: under depth noise asym_desk's door puts 0.51 of its drawer's start points within
-    2 tau of moved end points, but only 0.22 of the drawer's end points come back near moved start points
-    (a leftover of the door: 0.73 and 0.48)."""
-    best, best_f = None, frac
+    become extra parts moving twice as far); an end point likewise under the inverse motion.
+
+    One part owns both when it explains more than `frac` on average over the two states. Not the start
+    alone: under depth noise asym_desk's door puts 0.51 of its drawer's start points within 2 tau of moved
+    end points, but only 0.22 of the drawer's end points come back near moved start points (a leftover of
+    the door: 0.73 and 0.48). Two parts own them when each state's points are explained by a different
+    part, each more than `frac`: 41083's two identical drawers pair the leftovers of one in the start
+    state with those of the other in the end state (0.98 and 0.97 explained, 0.49 on average by either)."""
+    f = np.zeros((len(parts), 2))
     for k, p in enumerate(parts):
-        f = []
-        for (X, Xn), (tree_all, tree_moved), qn, T in ((start, trees[1], normals[1], p.T),
-                                                         (end, trees[0], normals[0], np.linalg.inv(p.T))):
+        for j, ((X, Xn), (tree_all, tree_moved), qn, T) in enumerate((
+                (start, trees[1], normals[1], p.T), (end, trees[0], normals[0], np.linalg.inv(p.T)))):
             Y, Yn = transform_points(T, X), Xn @ T[:3, :3].T
             d, _ = tree_moved.query(Y, distance_upper_bound=2 * tau, workers=-1)
-            f.append(max(float(np.mean(np.isfinite(d))),
-                         float(np.mean(part_motion.matched(Y, Yn, tree_all, qn, tau, min_cos=0.5)))))
-        if np.mean(f) > best_f:
-            best, best_f = k, float(np.mean(f))
-    return best
+            f[k, j] = max(float(np.mean(np.isfinite(d))),
+                          float(np.mean(part_motion.matched(Y, Yn, tree_all, qn, tau, min_cos=0.5))))
+    if not len(parts):
+        return None
+    k = int(np.argmax(f.mean(1)))
+    if f[k].mean() > frac:
+        return k, k
+    ks, ke = int(np.argmax(f[:, 0])), int(np.argmax(f[:, 1]))
+    return (ks, ke) if f[ks, 0] > frac and f[ke, 1] > frac else None
 
 
 def _swept(ps, ns, rem_s, qe, ne, rem_e, tree, voxel, size, min_points, rng, top: int = 6):
