@@ -295,6 +295,32 @@ def test_split_moving_does_not_swap_two_identical_drawers():
         assert np.linalg.norm(p.T[:3, 3] - T_true[:3, 3]) < 0.005
 
 
+def test_leftovers_are_owned_by_the_parts_whose_motions_explain_them_in_each_state():
+    # 41083: of two identical drawers, the start leftovers of one and the end leftovers of the other pair
+    # up as a candidate (a swap); neither drawer's motion explains it on average over the two states, but
+    # each state's points are explained by one of them; a door is explained by neither
+    rng = np.random.default_rng(6)
+    a, a_n = _box_surface([0.0, 0.0, 0.0], [0.3, 0.25, 0.12], 0.006, rng)
+    b, b_n, c, c_n = a + [0, 0.5, 0], a_n, a + [0, 0, 0.3], a_n
+    T_a, T_b = (joint_transform("prismatic", [0, 0, 0], [1, 0, 0], d) for d in (0.12, 0.2))
+    T_c = joint_transform("revolute", [0, 0, 0], [0, 0, 1], np.deg2rad(-60))  # a door
+    ps, ns = np.r_[a, b, c], np.r_[a_n, b_n, c_n]
+    qe = np.r_[transform_points(T_a, a), transform_points(T_b, b), transform_points(T_c, c)]
+    ne = ns.copy()
+    trees = (cKDTree(ps), cKDTree(ps)), (cKDTree(qe), cKDTree(qe))
+    n = len(a)
+    parts = [moving_parts.MovingPart(T_a, np.arange(n), np.arange(n), 2 * n),
+             moving_parts.MovingPart(T_b, n + np.arange(n), n + np.arange(n), 2 * n)]
+    rim, tau = np.flatnonzero(a[:, 0] > 0.28), 0.016
+
+    def owners(S, E):
+        return moving_parts._explained_by(parts, (ps[S], ns[S]), (qe[E], ne[E]), trees, (ns, ne), tau)
+
+    assert owners(rim, rim) == (0, 0)  # one drawer's rim, seen in both states
+    assert owners(rim, n + rim) == (0, 1)  # the swap
+    assert owners(2 * n + np.arange(n), 2 * n + np.arange(n)) is None  # the door
+
+
 def _cylinder_wall(radius, z0, z1, step, rng):
     """(n, 3) points and outward (n, 3) normals on the side wall of a vertical cylinder (no bottom)."""
     n = int(2 * np.pi * radius * (z1 - z0) / step ** 2)
