@@ -12,7 +12,14 @@ explained point along the observed surface, among the labels still allowed for t
   coincidences (a drawer's side wall near the cabinet's frame fits the base's motion), so the sources are
   eroded a few rings, and explained points cut off from their label's main region are dropped;
 - a point no motion explains may only take a label whose motion carries it somewhere the other state's
-  cameras did not see through (visibility), else it is left out (-1).
+  cameras did not see through (visibility), else it is left out (-1);
+- a smooth patch of points no motion explains (graph edges whose normals agree within `patch_cos`) is
+  one piece of surface: its points that took a moving part's label take the moving label most of them
+  reached, where that is allowed. Two labels spreading into one plane from different sides meet somewhere
+  in its middle (the cabinet's open door's inside, unseen at the start, took the drawer's label near the
+  hinge on 1,305 points, a sheet in the drawer's mesh; 242 after the vote). The base's points neither
+  vote nor change: under depth noise smoothed normals chain a patch across a fridge's hinge crease, and
+  letting the base's points follow moved 20,000 of its static points onto its doors.
 """
 
 from __future__ import annotations
@@ -95,8 +102,8 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
         possible_s = _possible(ps, fits_s, [T_es @ T for T in motions], obs_e, margin)
         possible_e = _possible(qe, fits_e, inv, obs_s, margin)
     out = []
-    for P, fits, possible, g in ((ps, fits_s, possible_s, None if graphs is None else graphs[0]),
-                                 (qe, fits_e, possible_e, None if graphs is None else graphs[1])):
+    for P, N, fits, possible, g in ((ps, ns, fits_s, possible_s, None if graphs is None else graphs[0]),
+                                    (qe, ne, fits_e, possible_e, None if graphs is None else graphs[1])):
         allowed = np.where(fits.any(1, keepdims=True), fits, True if possible is None else possible)
         lab = np.where(fits.sum(1) == 1, np.argmax(fits, 1), -1)
         if g is not None:
@@ -105,6 +112,7 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
             within = [_restrict(g, allowed[:, label]) for label in range(allowed.shape[1])]
             sources = _prune(within, _erode(g, lab))
             lab = np.where(lab >= 0, lab, _propagate(within, sources, allowed))
+            lab = _patch_vote(g, N, lab, ~fits.any(1), allowed)
         out.append(_vote(P, lab, allowed, k, fill_base=possible is None))
     return out[0], out[1]
 
@@ -187,6 +195,31 @@ def _propagate(within: list[csr_matrix], sources: np.ndarray, allowed: np.ndarra
     dist[~allowed] = np.inf
     best = np.argmin(dist, 1)
     return np.where(np.isfinite(dist[np.arange(n), best]), best, -1)
+
+
+def _patch_vote(graph: csr_matrix, normals: np.ndarray, lab: np.ndarray, free: np.ndarray, allowed: np.ndarray,
+                patch_cos: float = 0.9, min_points: int = 50) -> np.ndarray:
+    """(n,) labels with the moving-part points of every smooth patch of the `free` (n,) bool points (those
+    no motion explains) given the moving label (>= 1) most of them carry, where allowed (n, L). A patch: a
+    component of the graph's edges between free points whose unit normals (n, 3) agree (cos > patch_cos),
+    with at least min_points points. Points labelled 0 (the base) or -1 keep their label."""
+    if not free.any():
+        return lab
+    g = graph.tocoo()
+    keep = free[g.row] & free[g.col] & (np.einsum("ij,ij->i", normals[g.row], normals[g.col]) > patch_cos)
+    n, L = allowed.shape
+    _, comp = connected_components(coo_matrix((np.ones(keep.sum()), (g.row[keep], g.col[keep])), shape=(n, n)),
+                                   directed=False)
+    size = np.bincount(comp[free], minlength=comp.max() + 1)
+    on = free & (lab >= 1)
+    counts = np.zeros((comp.max() + 1, L), int)
+    np.add.at(counts, (comp[on], lab[on]), 1)
+    idx = np.flatnonzero(on & (size[comp] >= min_points))
+    major = np.argmax(counts, 1)[comp[idx]]
+    ok = allowed[idx, major]
+    out = lab.copy()
+    out[idx[ok]] = major[ok]
+    return out
 
 
 def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill_base: bool) -> np.ndarray:

@@ -103,3 +103,33 @@ def test_erosion_drops_a_thin_coincidence_but_keeps_a_thin_part():
     out = part_labels._erode(g, lab, rings=5, keep=0.25)
     assert not (out[col == 5] == 1).any() and (out[col == 18] == 1).any()
     assert (out == 3).any() and (out[col == 30] == 2).all()
+
+
+def test_a_smooth_patch_no_motion_explains_takes_one_moving_label_and_the_base_keeps_its_points():
+    # a plane of points no motion explains (an open door's inside, unseen at the start) that labels 1 and
+    # 2 reached from two sides, plus a few base points in it; a crease (normals 90 deg apart) ends the patch
+    from scipy.sparse import coo_matrix
+
+    g = np.arange(20)
+    ii, jj = np.meshgrid(g, g, indexing="ij")
+    n = 400
+    idx = (ii * 20 + jj).ravel()
+    right, down = idx[(jj < 19).ravel()], idx[(ii < 19).ravel()]
+    rows, cols = np.r_[right, down], np.r_[right + 1, down + 20]
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)).tocsr()
+    graph = graph + graph.T
+    normals = np.tile([0.0, 0.0, 1.0], (n, 1))
+    crease = (jj >= 16).ravel()  # the last four columns face along x: another patch
+    normals[crease] = [1.0, 0.0, 0.0]
+    lab = np.where((jj < 10).ravel(), 1, 2)  # label 2 holds columns 10-19: the minority of the plane
+    lab[:40] = np.where((jj < 10).ravel()[:40], 1, 0)  # rows 0-1: label 1 and the base
+    free = np.ones(n, bool)
+    allowed = np.ones((n, 3), bool)
+    out = part_labels._patch_vote(graph, normals, lab, free, allowed)
+    plane = ~crease
+    assert np.all(out[plane & (lab >= 1)] == 1)
+    assert np.all(out[lab == 0] == 0)
+    assert np.all(out[crease] == lab[crease])  # its own patch, all label 2 (or the base) already
+    # a label not allowed for a point is not given to it
+    allowed[5 * 20 + 12, 1] = False
+    assert part_labels._patch_vote(graph, normals, lab, free, allowed)[5 * 20 + 12] == 2
