@@ -22,8 +22,8 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import gaussians as gs
-from . import (axis_snap, global_align, ground_cap, hinge_flip, joint_fit, kinematic_tree, moving_parts, part_labels,
-               part_mesh, part_motion, slide_walls, summary_plot)
+from . import (axis_snap, global_align, ground_cap, hinge_flip, hinge_search, joint_fit, kinematic_tree, moving_parts,
+               part_labels, part_mesh, part_motion, slide_walls, summary_plot)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -248,6 +248,9 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     with timer("axis_snap"):
         if cfg.gravity and cfg.axis_snap:
             _snap_axes(S.points, S.normals, lab_s, Q, Qn, motions, tree_parents, voxel, notes)
+    with timer("hinge_search"):
+        _search_hinges(S.points, S.normals, lab_s, Q, Qn, motions, tree_parents, voxel,
+                       (data["end"].images, np.linalg.inv(G), margin), notes)
     with timer("joint_fit"):
         joints, part_names = _fit_joints(S.points, S.normals, lab_s, Q, Qn, lab_e, motions, tree_parents, voxel,
                                          (data["end"].images, np.linalg.inv(G), margin),
@@ -543,6 +546,42 @@ def _snap_axes(P, Pn, lab_s, Q, Qn, motions, parents, voxel: float, notes: list[
                          f"{snap.matched_snap:.3f}; --no-axis-snap keeps the free fit)")
 
 
+def _seen_fit(moved: np.ndarray, tree_q: cKDTree, end_view, voxel: float) -> tuple[float, float]:
+    """(RMSE of the moved (n, 3) points within 2 voxels of the end surface, the fraction of them there
+    among those some end camera can see). end_view : (end-state images, T_end_from_start (4, 4), margin).
+    A door's front that ends up facing the floor is unseen, not unexplained (it made a right oven door look
+    doubtful)."""
+    d, _ = tree_q.query(moved, distance_upper_bound=2 * voxel, workers=-1)
+    ok = np.isfinite(d)
+    rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("inf")
+    obs_e, T_es, margin = end_view
+    free, occ = moving_parts.visibility_votes(transform_points(T_es, moved), obs_e, margin)
+    seen = ok | (free + occ > 0)
+    return rmse, float(ok.sum() / max(seen.sum(), 1))
+
+
+def _search_hinges(P, Pn, lab_s, Q, Qn, motions, parents, voxel: float, end_view, notes: list[str]) -> None:
+    """Search again, in place, the pivot and angle of each revolute part whose seen points the end
+    surface confirms least (hinge_search)."""
+    tree_q = cKDTree(Q)
+    cfg = hinge_search.HingeSearchConfig()
+    for k in range(1, len(motions)):
+        sel = lab_s == k
+        if not sel.any():
+            continue
+        _, fraction = _seen_fit(transform_points(motions[k], P[sel]), tree_q, end_view, voxel)
+        if fraction >= cfg.max_inlier_fraction:
+            continue
+        found = hinge_search.search_hinge(motions[k], motions[parents[k]], P[sel], Pn[sel], Q, Qn, voxel, cfg,
+                                          tree=tree_q)
+        if found is None:
+            continue
+        motions[k] = found.T
+        notes.append(f"part_{k}: {fraction:.2f} of its seen points confirmed its turn; a pivot "
+                     f"{found.pivot_shift:.3g} units away fits the other state's surface better (Tukey-weighted share "
+                     f"{found.matched_before:.3f} -> {found.matched_after:.3f}; see hinge_search)")
+
+
 def _fit_joints(P, Pn, lab_s, Q, Qn, lab_e, motions, parents, voxel, end_view, cfg, notes):
     """Joint per moving part, relative to its parent; parts that did not move are folded into notes.
 
@@ -561,14 +600,7 @@ def _fit_joints(P, Pn, lab_s, Q, Qn, lab_e, motions, parents, voxel, end_view, c
         if model is None:
             notes.append(f"{names[k]} did not move measurably; kept as a rigid piece of its parent")
             continue
-        moved = transform_points(motions[k], pts)
-        d, _ = tree_q.query(moved, distance_upper_bound=2 * voxel, workers=-1)
-        ok = np.isfinite(d)
-        rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("inf")
-        obs_e, T_es, margin = end_view
-        free, occ = moving_parts.visibility_votes(transform_points(T_es, moved), obs_e, margin)
-        seen = ok | (free + occ > 0)
-        inlier_fraction = float(ok.sum() / max(seen.sum(), 1))
+        rmse, inlier_fraction = _seen_fit(transform_points(motions[k], pts), tree_q, end_view, voxel)
         models = [(model, names[parents[k]], names[k], f"joint_{k}")]
         if model.type == "revolute":
             turn = motions[parents[k]] @ model.transform()
