@@ -1,19 +1,20 @@
-"""A hinge that few of its seen points confirm: its pivot and angle searched on a grid, then refitted.
+"""A hinge that few of its seen points confirm: its pivot and angle searched again on a grid.
 
 A door that shows the cameras little common surface in its two states (the built-in oven's: its front
 closed, its inside open) leaves ICP a shallow optimum: on the misaligned oven the fitted turn put 0.064 of
 the door's points on the other state's surface, its pivot 2.7 cm below the true hinge, while the true turn
-puts 0.106 there. Those turns differ by a shift of the pivot across the axis and a degree or two of
-angle, which ICP's nearest-point matches do not cross (Tukey-weighted, per point: 0.038 against
-0.075). So when fewer than `max_inlier_fraction` of a
-revolute part's points that some end camera can see land on the end surface (the joint confidence's
-inlier fraction; every other part of the built-in scenes and the 17 real assets has 0.8 or more), its
-pivot is tried on a grid across the axis (`pivot_voxels` either way, a voxel apart) and its angle within
-`angle_deg`, axis direction fixed, each scored by the Tukey-weighted matches of a sample of its points
-(part_motion.tukey_weight: a plain count ties every turn that keeps the points within tolerance), on
-grids from coarse to fine. No ICP after it: from the grid's best turn on the misaligned oven, point-to-plane
-ICP over (pivot, angle) slid back to the shallow optimum (its pivot 0.2 mm from where it started). The
-search replaces the motion when it matches more of the part's points.
+puts 0.106 there (Tukey-weighted, per point: 0.038 against 0.075). Those turns differ by a shift of the
+pivot across the axis and a degree or two of angle, which ICP's nearest-point matches do not cross.
+
+So when fewer than `max_inlier_fraction` of a revolute part's points that some end camera can see land on
+the end surface (the joint confidence's inlier fraction; every other part of the built-in scenes and the
+17 real assets has 0.8 or more), its pivot is tried on a grid across the axis (`pivot_voxels` either way,
+`pivot_step_voxels` apart) and its angle within `angle_deg` (`angle_step_deg` apart), axis direction
+fixed, then on finer grids around the best (`levels`). Each turn is scored by the Tukey-weighted matches
+of a sample of its points (part_motion.tukey_weight: a plain count ties every turn that keeps the points
+within tolerance). No ICP after it: from the grid's best turn on the misaligned oven, point-to-plane ICP
+over (pivot, angle) slid back to the shallow optimum (its pivot 0.2 mm from where it started). The search
+replaces the motion when it scores higher on all of the part's points.
 """
 
 from __future__ import annotations
@@ -40,19 +41,19 @@ class HingeSearchConfig:
 
 @dataclass
 class HingeSearch:
-    """T (4, 4) the part's new start -> end motion (start world); matched_before / matched_after the
+    """T (4, 4) the part's new start -> end motion (start world); score_before / score_after the
     Tukey-weighted shares of its points on the other state's surface (part_motion.tukey_weight per point);
     pivot_shift (metres) how far the pivot moved."""
     T: np.ndarray
-    matched_before: float
-    matched_after: float
+    score_before: float
+    score_after: float
     pivot_shift: float
 
 
 def search_hinge(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray,
                  Qn: np.ndarray, voxel: float, cfg: HingeSearchConfig = HingeSearchConfig(),
                  tree: cKDTree | None = None) -> HingeSearch | None:
-    """The part's turn with pivot and angle searched again, or None when nothing matches more.
+    """The part's turn with pivot and angle searched again, or None when no turn scores higher.
 
     T, T_parent : (4, 4) start -> end motions (start world) of the part and of its parent; P, Pn (n, 3) the
     part's start points and normals; Q, Qn (m, 3) the end state's points and normals in the start world.
@@ -70,14 +71,15 @@ def search_hinge(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndar
         """x = (pivot shift along e1, along e2 (metres), angle (rad))."""
         return T_parent @ joint_transform("revolute", o0 + x[0] * e1 + x[1] * e2, d, x[2])
 
-    def matched(M, idx=slice(None)) -> float:
+    def score(M, idx=slice(None)) -> float:
         """Tukey-weighted share of the points (idx) M lands on the end surface (1 = all, exactly)."""
-        d = part_motion.matched_distance(transform_points(M, P[idx]), Pn[idx] @ M[:3, :3].T, tree, Qn, tau, 0.5)
-        return part_motion.tukey_weight(d, tau) / len(d)
+        dist = part_motion.matched_distance(transform_points(M, P[idx]), Pn[idx] @ M[:3, :3].T, tree, Qn, tau,
+                                            0.5)
+        return part_motion.tukey_weight(dist, tau) / len(dist)
 
     sub = np.random.default_rng(0).choice(len(P), min(len(P), cfg.max_points), replace=False)
     x = np.array([0.0, 0.0, model.value])
-    best_f = matched(motion(x), sub)
+    best_f = score(motion(x), sub)
     # coarse to fine, each grid around the best so far
     span, step = cfg.pivot_voxels * voxel, cfg.pivot_step_voxels * voxel
     a_span, a_step = np.radians(cfg.angle_deg), np.radians(cfg.angle_step_deg)
@@ -86,11 +88,11 @@ def search_hinge(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndar
         for a in np.arange(-span, span + 1e-12, step):
             for b in np.arange(-span, span + 1e-12, step):
                 for t in np.arange(-a_span, a_span + 1e-12, a_step):
-                    f = matched(motion(c + [a, b, t]), sub)
+                    f = score(motion(c + [a, b, t]), sub)
                     if f > best_f:
                         x, best_f = c + [a, b, t], f
         span, step, a_span, a_step = step, step / 4, a_step, a_step / 4
-    f_before, f_after = matched(T), matched(motion(x))
+    f_before, f_after = score(T), score(motion(x))
     if f_after <= f_before:
         return None
     return HingeSearch(motion(x), f_before, f_after, float(np.hypot(x[0], x[1])))

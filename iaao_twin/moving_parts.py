@@ -313,6 +313,8 @@ def _explained_by(parts: list[MovingPart], start: tuple, end: tuple, trees: tupl
     the door: 0.73 and 0.48). Two parts own them when each state's points are explained by a different
     part, each more than `frac`: 41083's two identical drawers pair the leftovers of one in the start
     state with those of the other in the end state (0.98 and 0.97 explained, 0.49 on average by either)."""
+    if not parts:
+        return None
     f = np.zeros((len(parts), 2))
     for k, p in enumerate(parts):
         for j, ((X, Xn), (tree_all, tree_moved), qn, T) in enumerate((
@@ -321,8 +323,6 @@ def _explained_by(parts: list[MovingPart], start: tuple, end: tuple, trees: tupl
             d, _ = tree_moved.query(Y, distance_upper_bound=2 * tau, workers=-1)
             f[k, j] = max(float(np.mean(np.isfinite(d))),
                           float(np.mean(part_motion.matched(Y, Yn, tree_all, qn, tau, min_cos=0.5))))
-    if not len(parts):
-        return None
     k = int(np.argmax(f.mean(1)))
     if f[k].mean() > frac:
         return k, k

@@ -245,16 +245,16 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                              "units from it explains the data too and was kept (see hinge_flip)")
     with timer("kinematic_tree"):
         tree_parents = kinematic_tree.build_tree(S.points, lab_s, motions, voxel)
+    tree_q = cKDTree(Q)  # the end surface in the start world, for the three stages below
+    end_view = (data["end"].images, np.linalg.inv(G), margin)
     with timer("axis_snap"):
         if cfg.gravity and cfg.axis_snap:
-            _snap_axes(S.points, S.normals, lab_s, Q, Qn, motions, tree_parents, voxel, notes)
+            _snap_axes(S.points, S.normals, lab_s, Q, Qn, tree_q, motions, tree_parents, voxel, notes)
     with timer("hinge_search"):
-        _search_hinges(S.points, S.normals, lab_s, Q, Qn, motions, tree_parents, voxel,
-                       (data["end"].images, np.linalg.inv(G), margin), notes)
+        _search_hinges(S.points, S.normals, lab_s, Q, Qn, tree_q, motions, tree_parents, voxel, end_view, notes)
     with timer("joint_fit"):
-        joints, part_names = _fit_joints(S.points, S.normals, lab_s, Q, Qn, lab_e, motions, tree_parents, voxel,
-                                         (data["end"].images, np.linalg.inv(G), margin),
-                                         cfg, notes)
+        joints, part_names = _fit_joints(S.points, S.normals, lab_s, Qn, tree_q, lab_e, motions, tree_parents,
+                                         voxel, end_view, cfg, notes)
     twin = Twin(parts=[], joints=joints, global_motion=G, timings=timer.timings, notes=notes)
     with atomic_output_dir(Path(cfg.out), cfg.overwrite) as tmp:
         with timer("part_mesh"):
@@ -523,14 +523,13 @@ def part_label(model: joint_fit.JointModel, points: np.ndarray) -> str:
     return "lid" if model.origin[2] <= zmid else "door"
 
 
-def _snap_axes(P, Pn, lab_s, Q, Qn, motions, parents, voxel: float, notes: list[str]) -> None:
+def _snap_axes(P, Pn, lab_s, Q, Qn, tree_q: cKDTree, motions, parents, voxel: float, notes: list[str]) -> None:
     """Refit each part's motion in place with its joint axis along world z or in the horizontal plane
     where the data agree as well (axis_snap); parents before their children, whose axes are fitted
     relative to them."""
     def depth(k: int) -> int:
         return 0 if parents[k] <= 0 else 1 + depth(parents[k])
 
-    tree_q = cKDTree(Q)
     for k in sorted(range(1, len(motions)), key=depth):
         sel = lab_s == k
         if not sel.any():
@@ -560,10 +559,10 @@ def _seen_fit(moved: np.ndarray, tree_q: cKDTree, end_view, voxel: float) -> tup
     return rmse, float(ok.sum() / max(seen.sum(), 1))
 
 
-def _search_hinges(P, Pn, lab_s, Q, Qn, motions, parents, voxel: float, end_view, notes: list[str]) -> None:
+def _search_hinges(P, Pn, lab_s, Q, Qn, tree_q: cKDTree, motions, parents, voxel: float, end_view,
+                   notes: list[str]) -> None:
     """Search again, in place, the pivot and angle of each revolute part whose seen points the end
     surface confirms least (hinge_search)."""
-    tree_q = cKDTree(Q)
     cfg = hinge_search.HingeSearchConfig()
     for k in range(1, len(motions)):
         sel = lab_s == k
@@ -579,10 +578,10 @@ def _search_hinges(P, Pn, lab_s, Q, Qn, motions, parents, voxel: float, end_view
         motions[k] = found.T
         notes.append(f"part_{k}: {fraction:.2f} of its seen points confirmed its turn; a pivot "
                      f"{found.pivot_shift:.3g} units away fits the other state's surface better (Tukey-weighted share "
-                     f"{found.matched_before:.3f} -> {found.matched_after:.3f}; see hinge_search)")
+                     f"{found.score_before:.3f} -> {found.score_after:.3f}; see hinge_search)")
 
 
-def _fit_joints(P, Pn, lab_s, Q, Qn, lab_e, motions, parents, voxel, end_view, cfg, notes):
+def _fit_joints(P, Pn, lab_s, Qn, tree_q, lab_e, motions, parents, voxel, end_view, cfg, notes):
     """Joint per moving part, relative to its parent; parts that did not move are folded into notes.
 
     end_view : (end-state images, T_end_from_start (4, 4), margin). The inlier fraction behind the
@@ -591,7 +590,6 @@ def _fit_joints(P, Pn, lab_s, Q, Qn, lab_e, motions, parents, voxel, end_view, c
     A screw motion whose slide the data show gives two joints through a helper link `<part>_slider`.
     """
     names = ["base"] + [f"part_{k}" for k in range(1, len(motions))]
-    tree_q = cKDTree(Q)
     joints: list[Joint] = []
     for k in range(1, len(motions)):
         pts, nrm = P[lab_s == k], Pn[lab_s == k]

@@ -31,7 +31,7 @@ def test_a_hinge_fitted_off_its_edge_is_found_again():
     P, Pn, Q, Qn = _scene(opened)
     off = rotation_about(AXIS, HINGE + [0.0, 0.0, -3 * VOXEL], np.radians(68.5))
     found = search_hinge(off, np.eye(4), P, Pn, Q, Qn, VOXEL)
-    assert found is not None and found.matched_after > found.matched_before
+    assert found is not None and found.score_after > found.score_before
     m = joint_fit.fit_joint(found.T, P)
     assert m.type == "revolute" and abs(np.degrees(m.value) - 70) < 0.2
     # the pivot lies on the true hinge line (a point on the axis, measured across it)
