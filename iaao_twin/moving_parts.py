@@ -201,9 +201,15 @@ def split_moving(ps: np.ndarray, ns: np.ndarray, moved_s: np.ndarray, qe: np.nda
 
 
 def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points, max_parts,
-                           max_icp_points: int = 2000, max_rank_points: int = 20000):
+                           max_icp_points: int = 2000, max_rank_points: int = 20000, max_idle: int = 2):
     """Greedy: refine every hypothesis on the moved points it explains, keep the one explaining most,
-    remove its points, repeat. Returns (parts, remaining start indices, remaining end indices)."""
+    remove its points, repeat. Returns (parts, remaining start indices, remaining end indices).
+
+    It stops after `max_idle` rounds in a row whose best motion explains too few points to be a part: a
+    round that removes nothing leaves the next one the same points to explain, and only its random
+    subsamples differ. On 179 (an office chair: casters and wheels too small to be parts) 12 of the 32
+    rounds were such repeats, 7 s each; one round in a row was not enough, as the round after one such
+    round found a piece there."""
     from .global_align import icp
 
     tau = 2.0 * voxel
@@ -213,8 +219,8 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
     rng = np.random.default_rng(0)
     # both states' surfaces and moved points, for telling a found part's leftovers from a new part
     trees = (cKDTree(ps), cKDTree(ps[rem_s])), (cKDTree(qe), cKDTree(qe[rem_e]))
-    rounds = 0
-    while (len(parts) < max_parts and rounds < max_parts + 4 and len(rem_s) >= min_points
+    rounds = idle = 0
+    while (len(parts) < max_parts and rounds < max_parts + 4 and idle < max_idle and len(rem_s) >= min_points
            and len(rem_e) >= min_points):
         rounds += 1  # merged leftovers count too: rims and hinge fringes must not take a round each
         tree = cKDTree(qe[rem_e])
@@ -245,7 +251,9 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
         if h < len(feats):
             feats.pop(h)
         if len(S) < min_points or len(E) < min_points:
+            idle += 1
             continue
+        idle = 0
         same = _same_motion(parts, T, ps[S], tau)
         owners = (same, same) if same is not None else _explained_by(
             parts, (ps[S], ns[S]), (qe[E], ne[E]), trees, (ns, ne), tau)

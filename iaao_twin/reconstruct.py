@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -119,7 +120,7 @@ def _progress(cfg: ReconstructConfig, desc: str):
         return None
     from tqdm import tqdm
 
-    return lambda it: tqdm(it, desc=desc, leave=False)
+    return lambda it, total=None: tqdm(it, desc=desc, leave=False, total=total)
 
 
 @dataclass
@@ -135,11 +136,10 @@ def _stage_gaussians(cap: Capture, cfg: ReconstructConfig) -> tuple[dict[str, St
     for name, st in cap.states.items():
         raw[name] = gs.backproject_state(st, progress=_progress(cfg, f"{name} views"))
     voxel = cfg.voxel if cfg.voxel > 0 else gs.auto_voxel(raw["start"][0], cfg.points_per_state)
-    out = {}
-    for name, (samples, images) in raw.items():
-        g, inv = gs.fuse(samples, voxel)
-        out[name] = StateData(samples, images, g, inv)
-    return out, voxel
+    # the two states fuse in two threads: sorting and bincount release the GIL (7138: 6.9 -> 3.7 s)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        fused = dict(zip(raw, pool.map(lambda r: gs.fuse(r[0], voxel), raw.values())))
+    return {name: StateData(samples, images, *fused[name]) for name, (samples, images) in raw.items()}, voxel
 
 
 def reconstruct(cfg: ReconstructConfig) -> ReconstructResult:

@@ -548,3 +548,35 @@ def test_a_screw_is_split_into_a_slide_and_a_turn_only_when_the_slide_is_seen():
             assert turn_model.type == "revolute" and np.degrees(turn_model.value) == pytest.approx(80, abs=1e-6)
             np.testing.assert_allclose(slide.transform() @ turn_model.transform(), T_motion, atol=1e-9)
             np.testing.assert_allclose(turn_model.transform() @ slide.transform(), T_motion, atol=1e-9)
+
+
+def test_discovery_stops_after_two_rounds_that_find_nothing_big_enough(monkeypatch):
+    # a drawer, a small block whose end state is seen sparsely (a quarter of its start points) and a box
+    # seen at the end only: the block's slide explains its start points but too few end points to be a
+    # part, round after round, and the end-only box keeps enough moved end points for more rounds
+    rng = np.random.default_rng(3)
+    drw, drw_n = _box_surface([0.0, -0.3, 0.0], [0.4, 0.3, 0.3], 0.008, rng)
+    blk, blk_n = _box_surface([0.0, 0.6, 0.0], [0.15, 0.66, 0.03], 0.006, rng)
+    T_drw = joint_transform("prismatic", [0, 0, 0], [1, 0, 0], 0.2)
+    T_blk = joint_transform("prismatic", [0, 0, 0], [0, 1, 0], 0.1)
+    sparse = rng.random(len(blk)) < 0.25
+    ps, ns = np.r_[drw, blk], np.r_[drw_n, blk_n]
+    inside, inside_n = _box_surface([0.0, -1.0, 0.0], [0.1, -0.9, 0.1], 0.006, rng)  # seen at the end only
+    qe = np.r_[transform_points(T_drw, drw), transform_points(T_blk, blk[sparse]), inside]
+    ne = np.r_[drw_n, blk_n[sparse], inside_n]
+    min_points = int(0.8 * len(blk))
+    assert sparse.sum() < min_points
+    calls = []
+    swept = moving_parts._swept
+
+    def counting_swept(*args, **kwargs):
+        calls.append(1)
+        return swept(*args, **kwargs)
+
+    monkeypatch.setattr(moving_parts, "_swept", counting_swept)
+    parts = moving_parts.split_moving(ps, ns, np.ones(len(ps), bool), qe, ne, np.ones(len(qe), bool),
+                                      voxel=0.008, min_points=min_points)
+    assert len(parts) == 1
+    assert np.linalg.norm(parts[0].T[:3, 3] - T_drw[:3, 3]) < 0.005
+    # one round finds the drawer, two find the block too small; without the stop it ran all 16 rounds
+    assert len(calls) == 3
