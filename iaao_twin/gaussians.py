@@ -136,6 +136,7 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
     Pixels at depth discontinuities (relative jump > edge_rel) and grazing pixels (|cos| of the view angle
     < min_cos) are dropped: their depth is the least reliable on a real sensor.
     The estimated noise of each view (pixel footprints, nan = unknown) is in the returned images.
+    progress: None, or a tqdm-like wrapper called as progress(iterable, total=number of views).
     """
     V = len(state.frames)
     depths = np.zeros((V, state.h, state.w), dtype=np.float32)
