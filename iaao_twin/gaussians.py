@@ -136,7 +136,6 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
     Pixels at depth discontinuities (relative jump > edge_rel) and grazing pixels (|cos| of the view angle
     < min_cos) are dropped: their depth is the least reliable on a real sensor.
     The estimated noise of each view (pixel footprints, nan = unknown) is in the returned images.
-    progress: None, or a tqdm-like wrapper called as progress(iterable, total=number of views).
     """
     V = len(state.frames)
     depths = np.zeros((V, state.h, state.w), dtype=np.float32)
@@ -144,47 +143,55 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
     masks = None if state.frames[0].mask_path is None else np.zeros((V, state.h, state.w), dtype=bool)
     K = state.K_cv
     fx = float(K[0, 0])
+    out: dict[str, list[np.ndarray]] = {k: [] for k in ("points", "colors", "normals", "footprint", "view",
+                                                         "pixel")}
+
+    def read(i: int):
+        return state.load_depth_m(i), state.load_mask(i), state.load_rgb(i)
+
+    views = range(len(state.frames))
     noise = np.full(V, np.nan)
-    uu = (np.arange(state.w) + 0.5 - K[0, 2]) / K[0, 0]
-    vv = (np.arange(state.h) + 0.5 - K[1, 2]) / K[1, 1]
-    # the unit viewing ray per pixel: the same for every view of the state
-    ray = np.stack(np.broadcast_arrays(uu[None, :], vv[:, None], np.ones((state.h, state.w))), axis=-1)
-    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
-
-    def lift(i: int) -> tuple[np.ndarray, ...] | None:
-        depth, mask, rgb_img = state.load_depth_m(i), state.load_mask(i), state.load_rgb(i)
-        if depth_filter is not None:
-            depth, noise[i] = denoise(depth, fx, depth_filter)
-        depths[i], rgbs[i] = depth, rgb_img
-        if masks is not None and mask is not None:
-            masks[i] = mask
-        valid = (depth > 0) & np.isfinite(depth)
-        if mask is not None:
-            valid &= mask
-        normals_cv = image_normals(depth, K)
-        valid &= ~_edge_pixels(depth, edge_rel)
-        # cos of the angle between the normal and the viewing ray
-        valid &= -np.einsum("hwc,hwc->hw", ray, normals_cv) > min_cos
-        T = state.frames[i].T_world_cam_gl
-        pts, idx = backproject(depth, K, T, valid)
-        if len(idx) == 0:
-            return None
-        n_gl = normals_cv.reshape(-1, 3)[idx] * np.array([1.0, -1.0, -1.0])
-        return (pts.astype(np.float32), rgb_img.reshape(-1, 3)[idx].astype(np.float32) / 255.0,
-                (n_gl @ T[:3, :3].T).astype(np.float32), (depth.reshape(-1)[idx] / fx).astype(np.float32),
-                np.full(len(idx), i, dtype=np.int32), idx.astype(np.int64))
-
-    views = range(V)
-    # one view per thread: PNG decoding and most of numpy's work release the GIL, so two threads keep
-    # both cores busy; map() returns the views in order, so the samples are the same as one thread's
+    ray = None
+    # PNG decoding releases the GIL: two reader threads keep ahead of the back-projection
     pool = ThreadPoolExecutor(max_workers=2)
     try:
-        lifted = pool.map(lift, views)
-        rows = [r for r in (progress(lifted, total=V) if progress else lifted) if r is not None]
+        loaded = pool.map(read, views)
+        for i in (progress(views) if progress else views):
+            depth, mask, rgb_img = next(loaded)
+            if depth_filter is not None:
+                depth, noise[i] = denoise(depth, fx, depth_filter)
+            depths[i], rgbs[i] = depth, rgb_img
+            if masks is not None and mask is not None:
+                masks[i] = mask
+            valid = (depth > 0) & np.isfinite(depth)
+            if mask is not None:
+                valid &= mask
+            normals_cv = image_normals(depth, K)
+            valid &= ~_edge_pixels(depth, edge_rel)
+            if ray is None:  # the unit viewing ray per pixel: the same for every view of the state
+                H, W = depth.shape
+                uu = (np.arange(W) + 0.5 - K[0, 2]) / K[0, 0]
+                vv = (np.arange(H) + 0.5 - K[1, 2]) / K[1, 1]
+                ray = np.stack(np.broadcast_arrays(uu[None, :], vv[:, None], np.ones((H, W))), axis=-1)
+                ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+            # cos of the angle between the normal and the viewing ray
+            cos = -np.einsum("hwc,hwc->hw", ray, normals_cv)
+            valid &= cos > min_cos
+            T = state.frames[i].T_world_cam_gl
+            pts, idx = backproject(depth, K, T, valid)
+            if len(idx) == 0:
+                continue
+            n_cv = normals_cv.reshape(-1, 3)[idx]
+            n_gl = n_cv * np.array([1.0, -1.0, -1.0])
+            rgb = rgb_img.reshape(-1, 3)[idx].astype(np.float32) / 255.0
+            out["points"].append(pts.astype(np.float32))
+            out["colors"].append(rgb)
+            out["normals"].append((n_gl @ T[:3, :3].T).astype(np.float32))
+            out["footprint"].append((depth.reshape(-1)[idx] / fx).astype(np.float32))
+            out["view"].append(np.full(len(idx), i, dtype=np.int32))
+            out["pixel"].append(idx.astype(np.int64))
     finally:
         pool.shutdown(cancel_futures=True)
-    keys = ("points", "colors", "normals", "footprint", "view", "pixel")
-    out = {k: [r[j] for r in rows] for j, k in enumerate(keys)}
     if not out["points"]:
         raise UserError(f"state {state.name}: no object pixel has valid depth in any view; "
                         "check the depth PNGs (millimetres, 0 = no measurement) and the masks")

@@ -120,7 +120,7 @@ def _progress(cfg: ReconstructConfig, desc: str):
         return None
     from tqdm import tqdm
 
-    return lambda it, total=None: tqdm(it, desc=desc, leave=False, total=total)
+    return lambda it: tqdm(it, desc=desc, leave=False)
 
 
 @dataclass
@@ -136,7 +136,7 @@ def _stage_gaussians(cap: Capture, cfg: ReconstructConfig) -> tuple[dict[str, St
     for name, st in cap.states.items():
         raw[name] = gs.backproject_state(st, progress=_progress(cfg, f"{name} views"))
     voxel = cfg.voxel if cfg.voxel > 0 else gs.auto_voxel(raw["start"][0], cfg.points_per_state)
-    # the two states fuse in two threads: sorting and bincount release the GIL (7138's: 9.0 -> 4.6 s)
+    # the two states fuse in two threads: sorting and bincount release the GIL (7138's two: 9.0 -> 4.6 s)
     with ThreadPoolExecutor(max_workers=2) as pool:
         fused = dict(zip(raw, pool.map(lambda r: gs.fuse(r[0], voxel), raw.values())))
     return {name: StateData(samples, images, *fused[name]) for name, (samples, images) in raw.items()}, voxel
