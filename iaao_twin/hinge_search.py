@@ -20,6 +20,7 @@ replaces the motion when it scores higher on all of the part's points.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import product
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -85,12 +86,11 @@ def search_hinge(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndar
     a_span, a_step = np.radians(cfg.angle_deg), np.radians(cfg.angle_step_deg)
     for _ in range(cfg.levels):
         c = x.copy()
-        for a in np.arange(-span, span + 1e-12, step):
-            for b in np.arange(-span, span + 1e-12, step):
-                for t in np.arange(-a_span, a_span + 1e-12, a_step):
-                    f = score(motion(c + [a, b, t]), sub)
-                    if f > best_f:
-                        x, best_f = c + [a, b, t], f
+        shifts = np.arange(-span, span + 1e-12, step)
+        for a, b, t in product(shifts, shifts, np.arange(-a_span, a_span + 1e-12, a_step)):
+            f = score(motion(c + [a, b, t]), sub)
+            if f > best_f:
+                x, best_f = c + [a, b, t], f
         span, step, a_span, a_step = step, step / 4, a_step, a_step / 4
     f_before, f_after = score(T), score(motion(x))
     if f_after <= f_before:
