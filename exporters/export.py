@@ -118,9 +118,8 @@ def export_twin(cfg: ExportConfig) -> ExportResult:
             yourdfpy.URDF.load(str(tmp / "urdf" / "model.urdf"), build_scene_graph=True, load_meshes=False)
         except Exception as e:  # our own output must load: a failure here is a bug, reported plainly
             raise RuntimeError(f"the written URDF does not load in yourdfpy: {e}") from e
-        _, extra = write_mjcf(tl.robot, tmp / "mjcf", MjcfOptions(actuators=cfg.actuators))
-        notes = tl.notes + [f"contact excluded between {a} and {b}: their hulls overlap at the start state"
-                            for a, b in extra]
+        _, contact_notes = write_mjcf(tl.robot, tmp / "mjcf", MjcfOptions(actuators=cfg.actuators))
+        notes = tl.notes + contact_notes
         timings["write"] = time.perf_counter() - t0
         meta = {"version": __version__, "source": "twin", "twin": str(twin_dir.absolute()),
                 "joint_convention": "joint values are the twin's values: value_start = start state, "
@@ -157,8 +156,8 @@ def export_asset(cfg: ExportConfig) -> ExportResult:
     out = Path(cfg.output)
     t0 = time.perf_counter()
     with atomic_output_dir(out, cfg.overwrite) as tmp:
-        _, extra = write_mjcf(robot, tmp, MjcfOptions(actuators=cfg.actuators))
-        notes = notes + [f"contact excluded between {a} and {b}: their hulls overlap at rest" for a, b in extra]
+        _, contact_notes = write_mjcf(robot, tmp, MjcfOptions(actuators=cfg.actuators))
+        notes = notes + contact_notes
         timings["write"] = time.perf_counter() - t0
         write_json(tmp / "export.json", {
             "version": __version__, "source": "urdf", "asset": str(Path(cfg.from_urdf).absolute()),

@@ -3,7 +3,8 @@ contact exclusions, actuators, keyframes) and scene.xml (includes model.xml, add
 
 Visual geoms: class "visual" (group 2, no contact). Collision hulls: class "collision" (group 3), named
 <link>_c0, _c1, ... . Every parent/child body pair is excluded from contact, plus every other pair whose
-hulls already overlap in the first keyframe (they would jam the joints from the first step on).
+hulls already overlap in the first keyframe (they would jam the joints from the first step on), and every
+pair whose hulls only graze, under the model's resolution, as one joint moves (grazing_pairs).
 """
 
 from __future__ import annotations
@@ -16,11 +17,15 @@ from lxml import etree
 from scipy.spatial.transform import Rotation
 
 from .robot_model import BoxGeom, CylinderGeom, MeshGeom, Robot, RobotJoint, Shape, SphereGeom, effective_inertia
+from .sweep import PENETRATION_TOL_REL, model_extent
 from .urdf_writer import fmt, write_mesh
 
 ACTUATOR_OMEGA = 20.0  # rad/s: natural frequency of each position servo; kp = I * omega^2
 ACTUATOR_DAMPING_RATIO = 1.0  # critically damped: kv = 2 * zeta * I * omega
 OVERLAP_TOLERANCE = 1e-4  # m: hulls closer than this at rest count as overlapping
+# of the extent: hulls touching no deeper as a joint moves graze (grazing_pairs); half of what verify's sweep
+# calls a deep contact
+GRAZE_TOLERANCE_REL = PENETRATION_TOL_REL / 2
 
 
 @dataclass
@@ -118,8 +123,7 @@ def _defaults(root: etree._Element, cls: str) -> None:
     etree.SubElement(col, "geom", type="mesh", group="3", rgba="0.9 0.4 0.2 0.5")
 
 
-def build_mjcf(robot: Robot, out: Path, options: MjcfOptions,
-               extra_excludes: list[tuple[str, str]] = ()) -> tuple[etree._Element, list[RobotJoint]]:
+def build_mjcf(robot: Robot, out: Path, options: MjcfOptions) -> tuple[etree._Element, list[RobotJoint]]:
     """The <mujoco> element (meshes are written to out/meshes/) and the joints in qpos order."""
     root = etree.Element("mujoco", model=robot.name)
     etree.SubElement(root, "compiler", angle="radian", meshdir="meshes", autolimits="true",
@@ -133,10 +137,8 @@ def build_mjcf(robot: Robot, out: Path, options: MjcfOptions,
     world = etree.SubElement(root, "worldbody")
     qpos_joints: list[RobotJoint] = []
     _body(world, robot, robot.root, np.eye(4), None, qpos_joints, cls)
-    contact = etree.SubElement(root, "contact")
-    pairs = [(j.parent, j.child) for j in robot.ordered_joints()] + list(extra_excludes)
-    for a, b in dict.fromkeys(pairs):
-        etree.SubElement(contact, "exclude", name=f"{a}__{b}", body1=a, body2=b)
+    etree.SubElement(root, "contact")
+    _exclude(root, [(j.parent, j.child) for j in robot.ordered_joints()])
     if options.actuators and qpos_joints:
         act = etree.SubElement(root, "actuator")
         start = next(iter(robot.keyframes.values()), {})
@@ -158,6 +160,16 @@ def build_mjcf(robot: Robot, out: Path, options: MjcfOptions,
     return root, qpos_joints
 
 
+def _exclude(root: etree._Element, pairs: list[tuple[str, str]]) -> None:
+    """Add <exclude> elements to the model's <contact> for the body pairs not excluded yet."""
+    contact = root.find("contact")
+    have = {frozenset((e.get("body1"), e.get("body2"))) for e in contact}
+    for a, b in pairs:
+        if frozenset((a, b)) not in have:
+            have.add(frozenset((a, b)))
+            etree.SubElement(contact, "exclude", name=f"{a}__{b}", body1=a, body2=b)
+
+
 def overlapping_pairs(xml_path: Path, key: int = 0) -> list[tuple[str, str]]:
     """Body pairs whose collision geoms overlap (penetrate) in keyframe `key` (or qpos0 without keys)."""
     import mujoco
@@ -175,6 +187,42 @@ def overlapping_pairs(xml_path: Path, key: int = 0) -> list[tuple[str, str]]:
                 n1, n2 = sorted((m.body(b1).name, m.body(b2).name))
                 pairs.add((n1, n2))
     return sorted(pairs)
+
+
+def grazing_pairs(xml_path: Path, key: int = 0, steps: int = 24) -> dict[tuple[str, str], float]:
+    """Body pairs whose collision geoms touch, never deeper than GRAZE_TOLERANCE_REL of the model's extent,
+    while one joint alone moves through its range from keyframe `key` (the others held there).
+
+    Hulls are up to about one remesh voxel larger than the surface (convex.py), and a reconstruction
+    merges gaps under its own voxel: the built-in storage's drawer fronts, 4 mm apart, came out touching
+    at 5 mm voxels, and its top drawer caught on the middle one's front (3-5 mm deep) and stopped halfway.
+    Such contacts are artefacts of the resolution; deeper ones are kept (a wrong part, a piece of one part
+    on another), and verify's sweep reports them. Returns {(body, body): deepest penetration (model units)}."""
+    import mujoco
+
+    m = mujoco.MjModel.from_xml_path(str(xml_path))
+    d = mujoco.MjData(m)
+    if m.nkey:
+        mujoco.mj_resetDataKeyframe(m, d, key)
+    mujoco.mj_forward(m, d)
+    q0 = d.qpos.copy()
+    tol = GRAZE_TOLERANCE_REL * model_extent(m, d)
+    deepest: dict[tuple[str, str], float] = {}
+    for j in range(m.njnt):
+        if int(m.jnt_type[j]) not in (int(mujoco.mjtJoint.mjJNT_HINGE), int(mujoco.mjtJoint.mjJNT_SLIDE)):
+            continue
+        a = m.jnt_qposadr[j]
+        lo, hi = m.jnt_range[j] if m.jnt_limited[j] else (q0[a] - np.pi, q0[a] + np.pi)
+        for q in np.linspace(lo, hi, steps):
+            d.qpos[:] = q0
+            d.qpos[a] = q
+            mujoco.mj_forward(m, d)
+            for c in d.contact[: d.ncon]:
+                b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+                if c.dist < -OVERLAP_TOLERANCE and b1 != b2 and b1 != 0 and b2 != 0:
+                    pair = tuple(sorted((m.body(b1).name, m.body(b2).name)))
+                    deepest[pair] = max(deepest.get(pair, 0.0), -float(c.dist))
+    return {p: depth for p, depth in sorted(deepest.items()) if depth <= tol}
 
 
 def write_scene(out: Path, robot_bounds: np.ndarray) -> Path:
@@ -202,8 +250,9 @@ def write_scene(out: Path, robot_bounds: np.ndarray) -> Path:
     return path
 
 
-def write_mjcf(robot: Robot, out: Path, options: MjcfOptions | None = None) -> tuple[Path, list[tuple[str, str]]]:
-    """Write out/model.xml, out/scene.xml and out/meshes/; returns (model path, extra excluded pairs)."""
+def write_mjcf(robot: Robot, out: Path, options: MjcfOptions | None = None) -> tuple[Path, list[str]]:
+    """Write out/model.xml, out/scene.xml and out/meshes/; returns (model path, one note per body pair
+    excluded from contact besides parent/child: overlapping_pairs, then grazing_pairs)."""
     import mujoco
 
     options = options or MjcfOptions()
@@ -212,10 +261,19 @@ def write_mjcf(robot: Robot, out: Path, options: MjcfOptions | None = None) -> t
     path = out / "model.xml"
     root, _ = build_mjcf(robot, out, options)
     path.write_bytes(etree.tostring(root, pretty_print=True, encoding="utf-8"))
-    extra = overlapping_pairs(path)
-    if extra:
-        root, _ = build_mjcf(robot, out, options, extra)
+    notes = []
+    overlap = overlapping_pairs(path)
+    if overlap:
+        _exclude(root, overlap)
         path.write_bytes(etree.tostring(root, pretty_print=True, encoding="utf-8"))
+        notes += [f"contact excluded between {a} and {b}: their hulls overlap in the first keyframe"
+                  for a, b in overlap]
+    graze = grazing_pairs(path)
+    if graze:
+        _exclude(root, list(graze))
+        path.write_bytes(etree.tostring(root, pretty_print=True, encoding="utf-8"))
+        notes += [f"contact excluded between {a} and {b}: their hulls graze ({depth:.4f} deep at most, under "
+                  f"{GRAZE_TOLERANCE_REL:.2%} of the model's size) as a joint moves" for (a, b), depth in graze.items()]
     m = mujoco.MjModel.from_xml_path(str(path))
     d = mujoco.MjData(m)
     if m.nkey:
@@ -227,4 +285,4 @@ def write_mjcf(robot: Robot, out: Path, options: MjcfOptions | None = None) -> t
         r = np.abs(d.geom_xmat[g].reshape(3, 3)) @ m.geom_aabb[g][3:]
         lo, hi = np.minimum(lo, c - r), np.maximum(hi, c + r)
     write_scene(out, np.stack([lo, hi]))
-    return path, extra
+    return path, notes

@@ -272,3 +272,30 @@ def test_screw_motion_through_a_helper_link(tmp_path):
 
     with pytest.raises(UserError, match="ghost has no mesh"):
         load_twin(twin)
+
+
+@pytest.mark.parametrize("overlap, grazes", [(0.003, True), (0.03, False)])
+def test_drawers_that_graze_their_neighbour_are_excluded_from_contact(tmp_path, overlap, grazes):
+    """Two drawer fronts stacked, the lower one 5 cm out at the start, the upper one's bottom `overlap`
+    below the lower one's top (a reconstruction merges gaps under its voxel): the upper one catches on the
+    lower one as it slides out. A shallow overlap is excluded from contact and the drawer sweeps its whole
+    range; a deep one (a wrong piece) is kept and the sweep reports it."""
+    import json
+
+    from exporters.sweep import sweep_model
+    from iaao_twin.joints import Joint
+    from test_export_fixtures import box
+
+    meshes = {"base": box([0, 0.2, 0.4], [0.6, 0.02, 0.8]), "upper": box([0, -0.3, 0.6], [0.6, 0.02, 0.4]),
+              "lower": box([0, -0.35, 0.2 + overlap / 2], [0.6, 0.02, 0.4 + overlap])}
+    joints = [Joint(f"{n}_slide", "prismatic", "base", n, [0, 0, 0], [0, -1, 0], 0.0, 0.2, (0.0, 0.2), label=n)
+              for n in ("upper", "lower")]
+    twin = write_box_twin(tmp_path / "twin", joints=joints, meshes=meshes)
+    export_twin(ExportConfig(twin=twin, **CHEAP))
+    xml = (twin / "mjcf" / "model.xml").read_text()
+    notes = json.loads((twin / "mjcf" / "export.json").read_text())["notes"]
+    sweep = {j["joint"]: j for j in sweep_model(twin / "mjcf" / "model.xml")["joints"]}
+    assert ('body1="lower" body2="upper"' in xml) == grazes
+    assert any("lower and upper: their hulls graze" in n for n in notes) == grazes
+    assert sweep["upper_slide"]["pass"] == grazes
+    assert sweep["lower_slide"]["pass"]
