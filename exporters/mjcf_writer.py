@@ -196,6 +196,7 @@ def grazing_pairs(xml_path: Path, key: int = 0, steps: int = 24) -> dict[tuple[s
     Hulls are up to about one remesh voxel larger than the surface (convex.py), and a reconstruction
     merges gaps under its own voxel: the built-in storage's drawer fronts, 4 mm apart, came out touching
     at 5 mm voxels, and its top drawer caught on the middle one's front (3-5 mm deep) and stopped halfway.
+    Touching counts (7619's keyboard: key joint_22 jammed at 61 % of its travel on link_23, 2e-5 deep).
     Such contacts are artefacts of the resolution; deeper ones are kept (a wrong part, a piece of one part
     on another), and verify's sweep reports them. Returns {(body, body): deepest penetration (model units)}."""
     import mujoco
@@ -219,7 +220,7 @@ def grazing_pairs(xml_path: Path, key: int = 0, steps: int = 24) -> dict[tuple[s
             mujoco.mj_forward(m, d)
             for c in d.contact[: d.ncon]:
                 b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-                if c.dist < -OVERLAP_TOLERANCE and b1 != b2 and b1 != 0 and b2 != 0:
+                if c.dist < 0 and b1 != b2 and b1 != 0 and b2 != 0:
                     pair = tuple(sorted((m.body(b1).name, m.body(b2).name)))
                     deepest[pair] = max(deepest.get(pair, 0.0), -float(c.dist))
     return {p: depth for p, depth in sorted(deepest.items()) if depth <= tol}
@@ -272,7 +273,7 @@ def write_mjcf(robot: Robot, out: Path, options: MjcfOptions | None = None) -> t
     if graze:
         _exclude(root, list(graze))
         path.write_bytes(etree.tostring(root, pretty_print=True, encoding="utf-8"))
-        notes += [f"contact excluded between {a} and {b}: their hulls graze ({depth:.4f} deep at most, under "
+        notes += [f"contact excluded between {a} and {b}: their hulls graze ({depth:.2g} deep at most, under "
                   f"{GRAZE_TOLERANCE_REL:.2%} of the model's size) as a joint moves" for (a, b), depth in graze.items()]
     m = mujoco.MjModel.from_xml_path(str(path))
     d = mujoco.MjData(m)
