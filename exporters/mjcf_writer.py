@@ -170,8 +170,20 @@ def _exclude(root: etree._Element, pairs: list[tuple[str, str]]) -> None:
             etree.SubElement(contact, "exclude", name=f"{a}__{b}", body1=a, body2=b)
 
 
-def overlapping_pairs(xml_path: Path, key: int = 0) -> list[tuple[str, str]]:
-    """Body pairs whose collision geoms overlap (penetrate) in keyframe `key` (or qpos0 without keys)."""
+def _penetrations(m, d) -> dict[tuple[str, str], float]:
+    """{(body, body) sorted by name: deepest penetration (positive model units)} over the contacts of
+    MjData d between two different bodies, the world left out; touching (dist < 0) counts."""
+    out: dict[tuple[str, str], float] = {}
+    for c in d.contact[: d.ncon]:
+        b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
+        if c.dist < 0 and b1 != b2 and b1 != 0 and b2 != 0:
+            pair = tuple(sorted((m.body(b1).name, m.body(b2).name)))
+            out[pair] = max(out.get(pair, 0.0), -float(c.dist))
+    return out
+
+
+def _model_at_key(xml_path: Path, key: int):
+    """(MjModel, MjData) of xml_path at keyframe `key` (qpos0 without keys), forward computed."""
     import mujoco
 
     m = mujoco.MjModel.from_xml_path(str(xml_path))
@@ -179,14 +191,13 @@ def overlapping_pairs(xml_path: Path, key: int = 0) -> list[tuple[str, str]]:
     if m.nkey:
         mujoco.mj_resetDataKeyframe(m, d, key)
     mujoco.mj_forward(m, d)
-    pairs = set()
-    for c in d.contact[: d.ncon]:
-        if c.dist < -OVERLAP_TOLERANCE:
-            b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-            if b1 != b2 and b1 != 0 and b2 != 0:
-                n1, n2 = sorted((m.body(b1).name, m.body(b2).name))
-                pairs.add((n1, n2))
-    return sorted(pairs)
+    return m, d
+
+
+def overlapping_pairs(xml_path: Path, key: int = 0) -> list[tuple[str, str]]:
+    """Body pairs whose collision geoms overlap (penetrate) in keyframe `key` (or qpos0 without keys)."""
+    m, d = _model_at_key(xml_path, key)
+    return sorted(p for p, depth in _penetrations(m, d).items() if depth > OVERLAP_TOLERANCE)
 
 
 def grazing_pairs(xml_path: Path, key: int = 0, steps: int = 24) -> dict[tuple[str, str], float]:
@@ -201,11 +212,7 @@ def grazing_pairs(xml_path: Path, key: int = 0, steps: int = 24) -> dict[tuple[s
     on another), and verify's sweep reports them. Returns {(body, body): deepest penetration (model units)}."""
     import mujoco
 
-    m = mujoco.MjModel.from_xml_path(str(xml_path))
-    d = mujoco.MjData(m)
-    if m.nkey:
-        mujoco.mj_resetDataKeyframe(m, d, key)
-    mujoco.mj_forward(m, d)
+    m, d = _model_at_key(xml_path, key)
     q0 = d.qpos.copy()
     tol = GRAZE_TOLERANCE_REL * model_extent(m, d)
     deepest: dict[tuple[str, str], float] = {}
@@ -218,11 +225,8 @@ def grazing_pairs(xml_path: Path, key: int = 0, steps: int = 24) -> dict[tuple[s
             d.qpos[:] = q0
             d.qpos[a] = q
             mujoco.mj_forward(m, d)
-            for c in d.contact[: d.ncon]:
-                b1, b2 = m.geom_bodyid[c.geom1], m.geom_bodyid[c.geom2]
-                if c.dist < 0 and b1 != b2 and b1 != 0 and b2 != 0:
-                    pair = tuple(sorted((m.body(b1).name, m.body(b2).name)))
-                    deepest[pair] = max(deepest.get(pair, 0.0), -float(c.dist))
+            for pair, depth in _penetrations(m, d).items():
+                deepest[pair] = max(deepest.get(pair, 0.0), depth)
     return {p: depth for p, depth in sorted(deepest.items()) if depth <= tol}
 
 
