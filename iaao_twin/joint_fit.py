@@ -27,6 +27,7 @@ class JointFitConfig:
     min_angle_deg: float = 1.0  # below this a motion is a translation
     max_axis_dist: float = 1.5  # revolute axis within this many part sizes of the part's centre
     min_motion: float = 1e-4  # metres; a smaller motion is no motion
+    max_slide_turn_voxels: float = 4.0  # a slide whose motion also turns the points more (RMS) fits no joint
 
 
 @dataclass
@@ -87,6 +88,16 @@ def fit_joint(T: np.ndarray, points: np.ndarray, cfg: JointFitConfig = JointFitC
     dist = float(np.linalg.norm(t_pri))
     eligible = np.degrees(theta) >= cfg.min_angle_deg and axis_dist <= cfg.max_axis_dist * size
     return JointModel("prismatic", t_pri / max(dist, 1e-12), c, dist, res_rev, res_pri, bool(eligible))
+
+
+def fits_a_joint(model: JointModel, voxel: float, cfg: JointFitConfig = JointFitConfig()) -> bool:
+    """False for a slide whose motion also turns the part, moving its points more than
+    cfg.max_slide_turn_voxels voxels (RMS) away from the slide: no hinge fits it (the turn is too small or
+    its axis too far from the part) and no slide does. On 103100 (a stapler) 6,163 points of its lid got
+    a 1.63-unit "slide" that left 0.123 units (15 voxels) of turn; every slide the benches matched to the
+    ground truth left under 1e-12. A revolute fit's residual is its slide along the axis, which
+    split_screw turns into a second joint where the data show it."""
+    return model.type != "prismatic" or model.residual_prismatic <= cfg.max_slide_turn_voxels * voxel
 
 
 def split_screw(T: np.ndarray, points: np.ndarray) -> tuple[JointModel, JointModel]:

@@ -253,8 +253,11 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     with timer("hinge_search"):
         _search_hinges(S.points, S.normals, lab_s, Q, Qn, tree_q, motions, tree_parents, voxel, end_view, notes)
     with timer("joint_fit"):
-        joints, part_names = _fit_joints(S.points, S.normals, lab_s, Qn, tree_q, lab_e, motions, tree_parents,
-                                         voxel, end_view, cfg, notes)
+        joints, part_names, dropped = _fit_joints(S.points, S.normals, lab_s, Qn, tree_q, lab_e, motions,
+                                                  tree_parents, voxel, end_view, cfg, notes)
+        for k in dropped:  # no joint explains their motion: their points are left out (-1), no mesh
+            lab_s[lab_s == k] = -1
+            lab_e[lab_e == k] = -1
     twin = Twin(parts=[], joints=joints, global_motion=G, timings=timer.timings, notes=notes)
     with atomic_output_dir(Path(cfg.out), cfg.overwrite) as tmp:
         with timer("part_mesh"):
@@ -588,15 +591,24 @@ def _fit_joints(P, Pn, lab_s, Qn, tree_q, lab_e, motions, parents, voxel, end_vi
     confidence counts only the part's points that some end camera can see after the motion: a door's
     front that ends up facing the floor is unseen, not unexplained (it made a right oven door look doubtful).
     A screw motion whose slide the data show gives two joints through a helper link `<part>_slider`.
+    A part without children whose motion fits no joint (joint_fit.fits_a_joint) gets none and is returned
+    in `dropped`. Returns (joints, part names, dropped part indices).
     """
     names = ["base"] + [f"part_{k}" for k in range(1, len(motions))]
     joints: list[Joint] = []
+    dropped: list[int] = []
     for k in range(1, len(motions)):
         pts, nrm = P[lab_s == k], Pn[lab_s == k]
         rel = np.linalg.inv(motions[parents[k]]) @ motions[k]
         model = joint_fit.fit_joint(rel, pts)
         if model is None:
             notes.append(f"{names[k]} did not move measurably; kept as a rigid piece of its parent")
+            continue
+        if not joint_fit.fits_a_joint(model, voxel) and k not in parents:
+            notes.append(f"{names[k]} ({len(pts)} points) left out: its motion fits no hinge and no slide (a "
+                         f"{model.value:.3g}-unit slide leaves {model.residual_prismatic:.3g} units of turn, "
+                         f"{model.residual_prismatic / voxel:.0f} voxels)")
+            dropped.append(k)
             continue
         rmse, inlier_fraction = _seen_fit(transform_points(motions[k], pts), tree_q, end_view, voxel)
         models = [(model, names[parents[k]], names[k], f"joint_{k}")]
@@ -624,7 +636,7 @@ def _fit_joints(P, Pn, lab_s, Qn, tree_q, lab_e, motions, parents, voxel, end_vi
             joints.append(j)
     if not joints:
         notes.append("no articulated part found: the object is one rigid body in both states")
-    return joints, names
+    return joints, names, dropped
 
 
 def _moved_pixels(sd: StateData, moved: np.ndarray) -> np.ndarray:

@@ -140,6 +140,22 @@ def test_joint_fit_prismatic_and_no_motion():
     assert joint_fit.fit_joint(np.eye(4), pts) is None
 
 
+def test_a_slide_that_also_turns_the_part_fits_no_joint():
+    # a 0.3 m box: a clean slide fits; a 0.2 deg wobble on it still fits; a 12 deg swing about an axis
+    # 3 m away (too far for a hinge: 1.5 part sizes) is fitted as a slide, but its turn leaves about
+    # 2.5 cm RMS, over 4 voxels of 5 mm, and fits no joint (103100's lid piece)
+    pts = np.random.default_rng(6).random((300, 3)) * 0.3
+    voxel = 0.005
+    slide = joint_fit.fit_joint(joint_transform("prismatic", [0, 0, 0], [1, 0, 0], 0.2), pts)
+    wobble = joint_fit.fit_joint(_rigid([0, 0, np.deg2rad(0.2)], [0.2, 0, 0]), pts)
+    swing = joint_fit.fit_joint(joint_transform("revolute", [0.15, 3.15, 0.15], [0, 0, 1], np.deg2rad(12)), pts)
+    assert slide.type == wobble.type == swing.type == "prismatic"
+    assert joint_fit.fits_a_joint(slide, voxel) and joint_fit.fits_a_joint(wobble, voxel)
+    assert swing.residual_prismatic > 4 * voxel and not joint_fit.fits_a_joint(swing, voxel)
+    hinge = joint_fit.fit_joint(joint_transform("revolute", [0, 0, 0], [0, 0, 1], np.deg2rad(60)), pts)
+    assert hinge.type == "revolute" and joint_fit.fits_a_joint(hinge, voxel)
+
+
 def test_visibility_votes_free_and_occupied():
     # one camera looking down -z at a floor 1 m away: a point half-way is in free space, one on the floor
     # is occupied, one below the floor is hidden
