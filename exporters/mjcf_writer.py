@@ -17,7 +17,7 @@ from lxml import etree
 from scipy.spatial.transform import Rotation
 
 from .robot_model import BoxGeom, CylinderGeom, MeshGeom, Robot, RobotJoint, Shape, SphereGeom, effective_inertia
-from .sweep import PENETRATION_TOL_REL, model_extent
+from .sweep import PENETRATION_TOL_REL, model_bounds, model_extent
 from .urdf_writer import fmt, write_mesh
 
 ACTUATOR_OMEGA = 20.0  # rad/s: natural frequency of each position servo; kp = I * omega^2
@@ -194,15 +194,15 @@ def _model_at_key(xml_path: Path, key: int):
     return m, d
 
 
-def overlapping_pairs(xml_path: Path, key: int = 0) -> list[tuple[str, str]]:
-    """Body pairs whose collision geoms overlap (penetrate) in keyframe `key` (or qpos0 without keys)."""
-    m, d = _model_at_key(xml_path, key)
+def overlapping_pairs(m, d) -> list[tuple[str, str]]:
+    """Body pairs whose collision geoms overlap (penetrate) at the pose of MjData d (a keyframe)."""
     return sorted(p for p, depth in _penetrations(m, d).items() if depth > OVERLAP_TOLERANCE)
 
 
-def grazing_pairs(xml_path: Path, key: int = 0, steps: int = 24) -> dict[tuple[str, str], float]:
-    """Body pairs whose collision geoms touch, never deeper than GRAZE_TOLERANCE_REL of the model's extent,
-    while one joint alone moves through its range from keyframe `key` (the others held there).
+def grazing_pairs(m, d, skip=(), steps: int = 24) -> dict[tuple[str, str], float]:
+    """Body pairs (not in `skip`) whose collision geoms touch, never deeper than GRAZE_TOLERANCE_REL of the
+    model's extent, while one joint alone moves through its range from the pose of MjData d (a keyframe;
+    the others held there). d is back at that pose on return.
 
     Hulls are up to about one remesh voxel larger than the surface (convex.py), and a reconstruction
     merges gaps under its own voxel: the built-in storage's drawer fronts, 4 mm apart, came out touching
@@ -212,7 +212,6 @@ def grazing_pairs(xml_path: Path, key: int = 0, steps: int = 24) -> dict[tuple[s
     on another), and verify's sweep reports them. Returns {(body, body): deepest penetration (model units)}."""
     import mujoco
 
-    m, d = _model_at_key(xml_path, key)
     q0 = d.qpos.copy()
     tol = GRAZE_TOLERANCE_REL * model_extent(m, d)
     deepest: dict[tuple[str, str], float] = {}
@@ -227,7 +226,9 @@ def grazing_pairs(xml_path: Path, key: int = 0, steps: int = 24) -> dict[tuple[s
             mujoco.mj_forward(m, d)
             for pair, depth in _penetrations(m, d).items():
                 deepest[pair] = max(deepest.get(pair, 0.0), depth)
-    return {p: depth for p, depth in sorted(deepest.items()) if depth <= tol}
+    d.qpos[:] = q0
+    mujoco.mj_forward(m, d)
+    return {p: depth for p, depth in sorted(deepest.items()) if depth <= tol and p not in skip}
 
 
 def write_scene(out: Path, robot_bounds: np.ndarray) -> Path:
@@ -258,36 +259,23 @@ def write_scene(out: Path, robot_bounds: np.ndarray) -> Path:
 def write_mjcf(robot: Robot, out: Path, options: MjcfOptions | None = None) -> tuple[Path, list[str]]:
     """Write out/model.xml, out/scene.xml and out/meshes/; returns (model path, one note per body pair
     excluded from contact besides parent/child: overlapping_pairs, then grazing_pairs)."""
-    import mujoco
-
     options = options or MjcfOptions()
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "model.xml"
     root, _ = build_mjcf(robot, out, options)
     path.write_bytes(etree.tostring(root, pretty_print=True, encoding="utf-8"))
-    notes = []
-    overlap = overlapping_pairs(path)
-    if overlap:
-        _exclude(root, overlap)
+    # one compile serves the bounds and both tests: an exclusion moves no geom, and the overlapping pairs
+    # it would drop from the grazing test are skipped by name
+    m, d = _model_at_key(path, 0)
+    bounds = model_bounds(m, d)
+    overlap = overlapping_pairs(m, d)
+    graze = grazing_pairs(m, d, skip=set(overlap))
+    notes = [f"contact excluded between {a} and {b}: their hulls overlap in the first keyframe" for a, b in overlap]
+    notes += [f"contact excluded between {a} and {b}: their hulls graze ({depth:.2g} deep at most, under "
+              f"{GRAZE_TOLERANCE_REL:.2%} of the model's size) as a joint moves" for (a, b), depth in graze.items()]
+    if overlap or graze:
+        _exclude(root, overlap + list(graze))
         path.write_bytes(etree.tostring(root, pretty_print=True, encoding="utf-8"))
-        notes += [f"contact excluded between {a} and {b}: their hulls overlap in the first keyframe"
-                  for a, b in overlap]
-    graze = grazing_pairs(path)
-    if graze:
-        _exclude(root, list(graze))
-        path.write_bytes(etree.tostring(root, pretty_print=True, encoding="utf-8"))
-        notes += [f"contact excluded between {a} and {b}: their hulls graze ({depth:.2g} deep at most, under "
-                  f"{GRAZE_TOLERANCE_REL:.2%} of the model's size) as a joint moves" for (a, b), depth in graze.items()]
-    m = mujoco.MjModel.from_xml_path(str(path))
-    d = mujoco.MjData(m)
-    if m.nkey:
-        mujoco.mj_resetDataKeyframe(m, d, 0)
-    mujoco.mj_forward(m, d)
-    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
-    for g in range(m.ngeom):  # world bounds of every geom's bounding box corners
-        c = d.geom_xpos[g] + d.geom_xmat[g].reshape(3, 3) @ m.geom_aabb[g][:3]
-        r = np.abs(d.geom_xmat[g].reshape(3, 3)) @ m.geom_aabb[g][3:]
-        lo, hi = np.minimum(lo, c - r), np.maximum(hi, c + r)
-    write_scene(out, np.stack([lo, hi]))
+    write_scene(out, bounds)
     return path, notes

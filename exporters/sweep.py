@@ -28,14 +28,20 @@ class SweepSettings:
     check_every: int = 5  # penetration is read every n steps
 
 
-def model_extent(m, d) -> float:
-    """Bounding-box diagonal of every geom at the current pose (model units)."""
+def model_bounds(m, d) -> np.ndarray:
+    """(2, 3) min / max corner of every geom's bounding box at the current pose (model units)."""
     lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
     for g in range(m.ngeom):
         R = d.geom_xmat[g].reshape(3, 3)
         c = d.geom_xpos[g] + R @ m.geom_aabb[g][:3]
         r = np.abs(R) @ m.geom_aabb[g][3:]
         lo, hi = np.minimum(lo, c - r), np.maximum(hi, c + r)
+    return np.stack([lo, hi])
+
+
+def model_extent(m, d) -> float:
+    """Bounding-box diagonal of every geom at the current pose (model units)."""
+    lo, hi = model_bounds(m, d)
     return float(np.linalg.norm(hi - lo))
 
 
