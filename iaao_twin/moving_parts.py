@@ -233,7 +233,9 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
         f_s, f_e = len(sub_s) / len(rem_s), len(sub_e) / len(rem_e)
         cands = []
         for h, T0 in enumerate(hyps):
-            a, _ = part_motion.inliers(ps[sub_s], ns[sub_s], qe[rem_e], ne[rem_e], T0, 1.5 * tau, tree)
+            # only the start side decides here (the end side cost a KD-tree over the moved sample per hypothesis)
+            a = np.flatnonzero(part_motion.matched(transform_points(T0, ps[sub_s]), ns[sub_s] @ T0[:3, :3].T,
+                                                   tree, ne[rem_e], 1.5 * tau, min_cos=0.5))
             if len(a) < min_points * f_s:
                 continue
             S = _subsample(sub_s[a], max_icp_points, rng)

@@ -371,13 +371,51 @@ def sweep_hypotheses(S: np.ndarray, size: float, angle_step_deg: float = 3.0, sl
 def coarse_scores(hyps: list[np.ndarray], P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray,
                   tau: float) -> np.ndarray:
     """(h,) number of (n, 3) points P that each motion puts within tau of the tree's points with agreeing
-    normals (Qn (m, 3) the tree points' normals)."""
-    n = len(P)
+    normals (Qn (m, 3) the tree points' normals).
+
+    Only the moved points that NearGrid cannot rule out go to the KD-tree: most hypotheses put most points
+    in empty space (41083: 6-9 % of 2.6 million moved points may have a neighbour), and asking the tree
+    about all of them cost 2-3 s per call, a third of its discovery stage. The counts are the same."""
     H = np.stack(hyps)  # (h, 4, 4)
-    Rt = np.swapaxes(H[:, :3, :3], 1, 2)  # batched matmul: einsum here cost seconds at 512 px
-    X = P @ Rt + H[:, None, :3, 3]
-    Xn = Pn @ Rt
-    d, j = tree.query(X.reshape(-1, 3), k=1, distance_upper_bound=tau, workers=-1)
+    pi, hi = np.nonzero(NearGrid(tree.data, tau).maybe_moved(P, H))
+    R = H[hi, :3, :3]
+    X = np.einsum("kij,kj->ki", R, P[pi]) + H[hi, :3, 3]
+    d, j = tree.query(X, k=1, distance_upper_bound=tau, workers=-1)
     ok = np.isfinite(d)
-    cos = np.einsum("nc,nc->n", Qn[np.where(ok, j, 0)], Xn.reshape(-1, 3))
-    return (ok & (cos > 0.5)).reshape(len(hyps), n).sum(1)
+    cos = np.einsum("kc,kc->k", Qn[np.where(ok, j, 0)], np.einsum("kij,kj->ki", R, Pn[pi]))
+    return np.bincount(hi[ok & (cos > 0.5)], minlength=len(hyps))
+
+
+class NearGrid:
+    """Which places may have one of a cloud's points within `radius`: the cloud's cells on a grid of cells
+    a little wider than radius, grown by one cell. A place in an empty cell has no point within radius
+    (each coordinate is off by less than one cell); one in a full cell may have."""
+
+    def __init__(self, points: np.ndarray, radius: float, pad: int = 3, max_cells: int = 2 ** 24) -> None:
+        from scipy import ndimage
+
+        self.cell = 1.001 * radius  # wider than radius, so rounding cannot lose a neighbour
+        while True:  # wider cells rule out less but stay exact: a cloud far larger than radius stays small
+            self.origin = points.min(0) - pad * self.cell
+            # pad cells on every side: the border stays empty, so places off the grid can be clipped onto it
+            self.shape = np.floor((points.max(0) - self.origin) / self.cell).astype(np.int64) + pad + 1
+            if np.prod(self.shape.astype(float)) <= max_cells:
+                break
+            self.cell *= 2
+        occupied = np.zeros(self.shape, bool)
+        c = np.floor((points - self.origin) / self.cell).astype(np.intp)
+        occupied[c[:, 0], c[:, 1], c[:, 2]] = True
+        self.full = ndimage.binary_dilation(occupied, np.ones((3, 3, 3), bool)).ravel()
+
+    def maybe_moved(self, P: np.ndarray, H: np.ndarray) -> np.ndarray:
+        """(n, h) bool: whether each of the (n, 3) points P, moved by each of the (h, 4, 4) motions H, may
+        have a cloud point within radius. Cell coordinates in float32 (off by far less than the 0.1 %
+        margin of the cell width), all motions in one matrix product."""
+        h, s = len(H), self.shape
+        A = np.swapaxes(H[:, :3, :3], 1, 2) / self.cell  # (h, 3, 3): row vectors times A
+        G = (P.astype(np.float32) @ A.transpose(1, 0, 2).reshape(3, 3 * h).astype(np.float32)).reshape(len(P), h, 3)
+        G += ((H[:, :3, 3] - self.origin) / self.cell).astype(np.float32)
+        np.floor(G, out=G)
+        np.clip(G, 0, (s - 1).astype(np.float32), out=G)
+        c = G.astype(np.int64)
+        return self.full[(c[..., 0] * s[1] + c[..., 1]) * s[2] + c[..., 2]]
