@@ -24,6 +24,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from . import neighbours
 from .joints import rotation_angle_deg
 
 
@@ -60,7 +61,7 @@ def _correspondences(p, n_src, tree, dst_pts, dst_nrm, max_dist: float, min_cos:
     nearest of its k nearest dst neighbours within max_dist whose normal agrees (cos > min_cos).
     Returns (sel (s,) indices into p, matched dst points (s, 3), their normals (s, 3), signed plane
     residuals (s,), Tukey weights (s,)), or None with fewer than 6 matches."""
-    d, j = tree.query(p, k=k, distance_upper_bound=max_dist, workers=-1)
+    d, j = neighbours.query(tree, p, k=k, distance_upper_bound=max_dist)
     d, j = d.reshape(len(p), k), j.reshape(len(p), k)
     ok = np.isfinite(d)
     jj = np.where(ok, j, 0)
@@ -196,7 +197,7 @@ def inlier_fraction(src: np.ndarray, T: np.ndarray, tree: cKDTree, tau: float) -
     """Fraction of (n, 3) src points that land within tau of the tree's points after T."""
     if len(src) == 0:
         return 0.0
-    d, _ = tree.query(src @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau, workers=-1)
+    d, _ = neighbours.query(tree, src @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau)
     return float(np.mean(np.isfinite(d)))
 
 
@@ -340,7 +341,7 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
 
     T, *alternatives = [grounded(U, fine(U, yaw_only=gravity), lambda V: fine(V, yaw_only=True, fix_z=True))
                         for U in [best] + alternatives]
-    d, _ = tree.query(pts_e @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau, workers=-1)
+    d, _ = neighbours.query(tree, pts_e @ T[:3, :3].T + T[:3, 3], distance_upper_bound=tau)
     ok = np.isfinite(d)
     sup_full = support_mask(pts_e)
     supf = float(np.mean(ok[sup_full])) if gravity and sup_full.any() else float("nan")

@@ -20,6 +20,7 @@ from scipy import sparse
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from . import neighbours
 from .cameras import project
 from .capture_format import CaptureState
 from .masks import ViewReader
@@ -343,7 +344,7 @@ def _spread_labels(P: np.ndarray, own: np.ndarray, sub: np.ndarray, sub_labels: 
     if len(src) == 0 or len(rest) == 0:
         return labels
     spacing = np.median(cKDTree(P[sub]).query(P[sub], k=2)[0][:, 1]) if len(sub) > 1 else 0.0
-    d, nn = cKDTree(P[src]).query(P[rest], k=1, distance_upper_bound=max(4.0 * spacing, 1e-9), workers=-1)
+    d, nn = neighbours.query(cKDTree(P[src]), P[rest], k=1, distance_upper_bound=max(4.0 * spacing, 1e-9))
     got = np.isfinite(d)
     labels[rest[got]] = labels[src[nn[got]]]
     return labels

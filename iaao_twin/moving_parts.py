@@ -20,7 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import part_motion
+from . import neighbours, part_motion
 from .cameras import project
 from .gaussians import StateImages
 from .joints import transform_points
@@ -113,7 +113,7 @@ def change_masks(points: np.ndarray, other_points: np.ndarray, other_obs: StateI
     near : (n,) bool, the points with a point of the other state within tau, when the caller has them.
     """
     if near is None:
-        near = np.isfinite(cKDTree(other_points).query(points, distance_upper_bound=tau, workers=-1)[0])
+        near = np.isfinite(neighbours.query(cKDTree(other_points), points, distance_upper_bound=tau)[0])
     cand = np.flatnonzero(~near)
     moved = np.zeros(len(points), dtype=bool)
     hidden = np.zeros(len(points), dtype=bool)
@@ -330,7 +330,7 @@ def _explained_by(parts: list[MovingPart], start: tuple, end: tuple, trees: tupl
         for j, ((X, Xn), (tree_all, tree_moved), qn, T) in enumerate((
                 (start, trees[1], normals[1], p.T), (end, trees[0], normals[0], np.linalg.inv(p.T)))):
             Y, Yn = transform_points(T, X), Xn @ T[:3, :3].T
-            d, _ = tree_moved.query(Y, distance_upper_bound=2 * tau, workers=-1)
+            d, _ = neighbours.query(tree_moved, Y, distance_upper_bound=2 * tau)
             f[k, j] = max(float(np.mean(np.isfinite(d))),
                           float(np.mean(part_motion.matched(Y, Yn, tree_all, qn, tau, min_cos=0.5))))
     k = int(np.argmax(f.mean(1)))
@@ -370,10 +370,10 @@ def reassign(parts: list[MovingPart], ps, ns, moved_s, qe, ne, moved_e, voxel: f
     tree_e, tree_s = cKDTree(qe[E_idx]), cKDTree(ps[S_idx])
     tau = 2.0 * voxel
     for _ in range(rounds):
-        ds = np.stack([tree_e.query(transform_points(p.T, ps[S_idx]), distance_upper_bound=tau,
-                                    workers=-1)[0] for p in parts], 1)
-        de = np.stack([tree_s.query(transform_points(np.linalg.inv(p.T), qe[E_idx]), distance_upper_bound=tau,
-                                    workers=-1)[0] for p in parts], 1)
+        ds = np.stack([neighbours.query(tree_e, transform_points(p.T, ps[S_idx]),
+                                             distance_upper_bound=tau)[0] for p in parts], 1)
+        de = np.stack([neighbours.query(tree_s, transform_points(np.linalg.inv(p.T), qe[E_idx]),
+                                             distance_upper_bound=tau)[0] for p in parts], 1)
         ls = np.where(np.isfinite(ds).any(1), np.argmin(ds, 1), -1)
         le = np.where(np.isfinite(de).any(1), np.argmin(de, 1), -1)
         new: list[MovingPart] = []

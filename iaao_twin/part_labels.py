@@ -29,6 +29,7 @@ from scipy.sparse import coo_matrix, csr_matrix, diags
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import cKDTree
 
+from . import neighbours
 from .gaussians import PixelSamples, StateImages
 from .joints import transform_points
 from .moving_parts import visibility_votes
@@ -228,7 +229,7 @@ def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill
     lab = lab.copy()
     decided, und = np.flatnonzero(lab >= 0), np.flatnonzero(lab < 0)
     if len(und) and len(decided):
-        _, nb = cKDTree(points[decided]).query(points[und], k=min(k, len(decided)), workers=-1)
+        _, nb = neighbours.query(cKDTree(points[decided]), points[und], k=min(k, len(decided)))
         nb = nb.reshape(len(und), -1)
         votes = np.zeros((len(und), allowed.shape[1]))
         for j in range(nb.shape[1]):

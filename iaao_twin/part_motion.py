@@ -18,6 +18,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from . import neighbours
 from .global_align import fpfh_ransac, icp
 from .joints import rotation_angle_deg, transform_points
 
@@ -99,7 +100,7 @@ def matched_distance(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarra
     """(n,) distance from each (n, 3) point to its nearest tree point within tau whose normal agrees
     (cos > min_cos), inf when there is none (of the k nearest)."""
     k = min(k, tree.n)
-    d, j = tree.query(P, k=k, distance_upper_bound=tau, workers=-1)
+    d, j = neighbours.query(tree, P, k=k, distance_upper_bound=tau)
     d, j = d.reshape(len(P), k), j.reshape(len(P), k)
     ok = np.isfinite(d)
     cos = np.einsum("nkc,nc->nk", Qn[np.where(ok, j, 0)], Pn)
@@ -377,45 +378,11 @@ def coarse_scores(hyps: list[np.ndarray], P: np.ndarray, Pn: np.ndarray, tree: c
     in empty space (41083: 6-9 % of 2.6 million moved points may have a neighbour), and asking the tree
     about all of them cost 2-3 s per call, a third of its discovery stage. The counts are the same."""
     H = np.stack(hyps)  # (h, 4, 4)
-    pi, hi = np.nonzero(NearGrid(tree.data, tau).maybe_moved(P, H))
+    pi, hi = np.nonzero(neighbours.NearGrid(tree.data, tau).maybe_moved(P, H))
     R = H[hi, :3, :3]
     X = np.einsum("kij,kj->ki", R, P[pi]) + H[hi, :3, 3]
-    d, j = tree.query(X, k=1, distance_upper_bound=tau, workers=-1)
+    d, j = neighbours.query(tree, X, k=1, distance_upper_bound=tau)
     ok = np.isfinite(d)
     cos = np.einsum("kc,kc->k", Qn[np.where(ok, j, 0)], np.einsum("kij,kj->ki", R, Pn[pi]))
     return np.bincount(hi[ok & (cos > 0.5)], minlength=len(hyps))
 
-
-class NearGrid:
-    """Which places may have one of a cloud's points within `radius`: the cloud's cells on a grid of cells
-    a little wider than radius, grown by one cell. A place in an empty cell has no point within radius
-    (each coordinate is off by less than one cell); one in a full cell may have."""
-
-    def __init__(self, points: np.ndarray, radius: float, pad: int = 3, max_cells: int = 2 ** 24) -> None:
-        from scipy import ndimage
-
-        self.cell = 1.001 * radius  # wider than radius, so rounding cannot lose a neighbour
-        while True:  # wider cells rule out less but stay exact: a cloud far larger than radius stays small
-            self.origin = points.min(0) - pad * self.cell
-            # pad cells on every side: the border stays empty, so places off the grid can be clipped onto it
-            self.shape = np.floor((points.max(0) - self.origin) / self.cell).astype(np.int64) + pad + 1
-            if np.prod(self.shape.astype(float)) <= max_cells:
-                break
-            self.cell *= 2
-        occupied = np.zeros(self.shape, bool)
-        c = np.floor((points - self.origin) / self.cell).astype(np.intp)
-        occupied[c[:, 0], c[:, 1], c[:, 2]] = True
-        self.full = ndimage.binary_dilation(occupied, np.ones((3, 3, 3), bool)).ravel()
-
-    def maybe_moved(self, P: np.ndarray, H: np.ndarray) -> np.ndarray:
-        """(n, h) bool: whether each of the (n, 3) points P, moved by each of the (h, 4, 4) motions H, may
-        have a cloud point within radius. Cell coordinates in float32 (off by far less than the 0.1 %
-        margin of the cell width), all motions in one matrix product."""
-        h, s = len(H), self.shape
-        A = np.swapaxes(H[:, :3, :3], 1, 2) / self.cell  # (h, 3, 3): row vectors times A
-        G = (P.astype(np.float32) @ A.transpose(1, 0, 2).reshape(3, 3 * h).astype(np.float32)).reshape(len(P), h, 3)
-        G += ((H[:, :3, 3] - self.origin) / self.cell).astype(np.float32)
-        np.floor(G, out=G)
-        np.clip(G, 0, (s - 1).astype(np.float32), out=G)
-        c = G.astype(np.int64)
-        return self.full[(c[..., 0] * s[1] + c[..., 1]) * s[2] + c[..., 2]]

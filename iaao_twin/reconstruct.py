@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from . import gaussians as gs
 from . import (axis_snap, global_align, ground_cap, hinge_flip, hinge_search, joint_fit, kinematic_tree, moving_parts,
-               part_labels, part_mesh, part_motion, slide_walls, summary_plot)
+               neighbours, part_labels, part_mesh, part_motion, slide_walls, summary_plot)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -313,8 +313,8 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
         # a lower bound of the floor, before the change detection: the points with an end point within tau
         # lie outside every pool (the cabinet's 180-degree turn at 64 x 512 px is then skipped without
         # carving: moving_parts 14.7 -> 13.0 s)
-        d, _ = cKDTree(transform_points(G, E.points)).query(S.points, distance_upper_bound=2.0 * voxel,
-                                                            workers=-1)
+        d, _ = neighbours.query(cKDTree(transform_points(G, E.points)), S.points,
+                                distance_upper_bound=2.0 * voxel)
         near = np.isfinite(d)
         turns.append((_travel(G, S.points[near], S.n), G, near))
     done: list[Explanation] = []
@@ -379,7 +379,7 @@ def _claim_moved(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, near: floa
             own, free = getattr(p, attr), np.flatnonzero(moved & ~held)
             if len(free) == 0 or len(own) == 0:
                 continue
-            d, _ = cKDTree(X[own]).query(X[free], distance_upper_bound=near * voxel, workers=-1)
+            d, _ = neighbours.query(cKDTree(X[own]), X[free], distance_upper_bound=near * voxel)
             cand = free[np.isfinite(d)]
             T = np.linalg.inv(p.T) if inverse else p.T
             ok = part_motion.matched(transform_points(T, X[cand]), Xn[cand] @ T[:3, :3].T, tree_y, Yn, tau,
@@ -553,7 +553,7 @@ def _seen_fit(moved: np.ndarray, tree_q: cKDTree, end_view, voxel: float) -> tup
     among those some end camera can see). end_view : (end-state images, T_end_from_start (4, 4), margin).
     A door's front that ends up facing the floor is unseen, not unexplained (it made a right oven door look
     doubtful)."""
-    d, _ = tree_q.query(moved, distance_upper_bound=2 * voxel, workers=-1)
+    d, _ = neighbours.query(tree_q, moved, distance_upper_bound=2 * voxel)
     ok = np.isfinite(d)
     rmse = float(np.sqrt(np.mean(d[ok] ** 2))) if ok.any() else float("inf")
     obs_e, T_es, margin = end_view

@@ -42,6 +42,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError, cKDTree
 
+from . import neighbours
 from .gaussians import StateImages
 from .joints import perpendicular_basis, transform_points
 from .moving_parts import pixels, visibility_votes
@@ -145,13 +146,13 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         """(len(P),) bool: a base surface across the slide is at P with the part at its most closed."""
         if stop_tree is None:
             return np.zeros(len(P), bool)
-        return np.isfinite(stop_tree.query(P + closed * out, distance_upper_bound=radius, workers=-1)[0])
+        return np.isfinite(neighbours.query(stop_tree, P + closed * out, distance_upper_bound=radius)[0])
 
     def own_panel(P):
         """(len(P),) bool: one of the part's own panels across the slide is at P (a drawer's back)."""
         if own_tree is None:
             return np.zeros(len(P), bool)
-        return np.isfinite(own_tree.query(P, distance_upper_bound=radius, workers=-1)[0])
+        return np.isfinite(neighbours.query(own_tree, P, distance_upper_bound=radius)[0])
 
     k = np.arange(1, max_steps + 1)
     P = (centres[:, None, :] + (s_end[:, None, None] - k[None, :, None] * voxel) * out).reshape(-1, 3)
