@@ -15,6 +15,7 @@ the first fit takes one of them, the other is left over and found next round.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -231,20 +232,26 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
         sub_e = _subsample(rem_e, max_rank_points, rng)
         tree_sub = cKDTree(qe[sub_e])
         f_s, f_e = len(sub_s) / len(rem_s), len(sub_e) / len(rem_e)
-        cands = []
-        for h, T0 in enumerate(hyps):
-            # only the start side decides here (the end side cost a KD-tree over the moved sample per hypothesis)
-            a = np.flatnonzero(part_motion.matched(transform_points(T0, ps[sub_s]), ns[sub_s] @ T0[:3, :3].T,
-                                                   tree, ne[rem_e], 1.5 * tau, min_cos=0.5))
-            if len(a) < min_points * f_s:
-                continue
-            S = _subsample(sub_s[a], max_icp_points, rng)
-            T = T0
+
+        def explained(T0):  # the sampled start points T0 explains (only the start side decides here)
+            return np.flatnonzero(part_motion.matched(transform_points(T0, ps[sub_s]), ns[sub_s] @ T0[:3, :3].T,
+                                                      tree, ne[rem_e], 1.5 * tau, min_cos=0.5))
+
+        def refined(job):
+            h, S = job
+            T = hyps[h]
             for dist in (1.5 * tau, tau):
                 T = icp(ps[S], ns[S], qe[rem_e], ne[rem_e], T, max_dist=dist, iters=15, tree=tree)
             d_s, d_e = part_motion.match_distances(ps[sub_s], ns[sub_s], qe[sub_e], ne[sub_e], T, tau, tree_sub)
             score = part_motion.tukey_weight(d_s, tau) / f_s + part_motion.tukey_weight(d_e, tau) / f_e
-            cands.append((score, h, T, np.isfinite(d_s), np.isfinite(d_e)))
+            return score, h, T, np.isfinite(d_s), np.isfinite(d_e)
+
+        # the hypotheses are refined on both cores (KD-tree queries and most numpy loops release the GIL);
+        # the random ICP samples are drawn first, in the order a single loop drew them
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            jobs = [(h, _subsample(sub_s[a], max_icp_points, rng))
+                    for h, a in enumerate(pool.map(explained, hyps)) if len(a) >= min_points * f_s]
+            cands = list(pool.map(refined, jobs))
         if not cands:
             break
         _, h, T, _, _ = _least_swap(cands, ps[sub_s])
