@@ -50,7 +50,10 @@ class NearGrid:
         A = np.swapaxes(H[:, :3, :3], 1, 2) / self.cell  # (h, 3, 3): row vectors times A
         G = (P.astype(np.float32) @ A.transpose(1, 0, 2).reshape(3, 3 * h).astype(np.float32)).reshape(len(P), h, 3)
         G += ((H[:, :3, 3] - self.origin) / self.cell).astype(np.float32)
-        np.floor(G, out=G)
-        np.clip(G, 0, (s - 1).astype(np.float32), out=G)
-        c = G.astype(np.int64)
-        return self.full[(c[..., 0] * s[1] + c[..., 1]) * s[2] + c[..., 2]]
+        np.clip(G, 0, (s - 1).astype(np.float32), out=G)  # off the grid -> its empty border
+        c = G.astype(np.int32)  # truncation is floor from 0 up; int32 holds max_cells
+        s32 = s.astype(np.int32)
+        flat = c[..., 0] * (s32[1] * s32[2])
+        flat += c[..., 1] * s32[2]
+        flat += c[..., 2]
+        return self.full[flat]
