@@ -285,18 +285,19 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
             T = T0
             for dist in (6 * coarse, 2 * coarse):
                 T = icp(ce[sup_e], cne[sup_e], cs[sup_s], cns[sup_s], T, max_dist=dist, iters=15,
-                        yaw_only=True, fix_z=True)
+                        tree=tree_sup, yaw_only=True, fix_z=True)
             starts.append(T)
         # all points too: a moved part near the ground (a bottom-hinged door lying open) is in the end's
         # support slab and drags the slab fit off the base (the oven turned 180 degrees without this path)
         T = T0
         for dist in (6 * coarse, 2 * coarse):
-            T = icp(ce, cne, cs, cns, T, max_dist=dist, iters=15, yaw_only=gravity)
+            T = icp(ce, cne, cs, cns, T, max_dist=dist, iters=15, tree=tree_s_coarse, yaw_only=gravity)
         starts.append(T)
         for T in starts:
-            T = grounded(T, icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10, yaw_only=gravity),
-                         lambda U: icp(ce, cne, cs, cns, U, max_dist=3 * voxel, iters=10, yaw_only=True,
-                                       fix_z=True))
+            T = grounded(T, icp(ce, cne, cs, cns, T, max_dist=3 * voxel, iters=10, tree=tree_s_coarse,
+                                yaw_only=gravity),
+                         lambda U: icp(ce, cne, cs, cns, U, max_dist=3 * voxel, iters=10, tree=tree_s_coarse,
+                                       yaw_only=True, fix_z=True))
             scored.append((score(T), T))
     # near ties (within `tie` of the points explained: a box-shaped body turned by 180 degrees matches its
     # front to its back, and under depth noise the details that tell them apart are lost; measured on the
@@ -336,7 +337,7 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
 
     def fine(T, **kw):
         for k in (3.0, 1.5):
-            T = icp(pts_e[::step], nrm_e[::step], pts_s, nrm_s, T, max_dist=k * voxel, iters=30, **kw)
+            T = icp(pts_e[::step], nrm_e[::step], pts_s, nrm_s, T, max_dist=k * voxel, iters=30, tree=tree, **kw)
         return T
 
     T, *alternatives = [grounded(U, fine(U, yaw_only=gravity), lambda V: fine(V, yaw_only=True, fix_z=True))
