@@ -45,11 +45,14 @@ class NearGrid:
     def maybe_moved(self, P: np.ndarray, H: np.ndarray) -> np.ndarray:
         """(n, h) bool: whether each of the (n, 3) points P, moved by each of the (h, 4, 4) motions H, may
         have a cloud point within radius. Cell coordinates in float32 (off by far less than the 0.1 %
-        margin of the cell width), all motions in one matrix product."""
+        margin of the cell width, as the points are taken about their centre), all motions in one matrix
+        product."""
         h, s = len(H), self.shape
+        o = P.mean(0)
         A = np.swapaxes(H[:, :3, :3], 1, 2) / self.cell  # (h, 3, 3): row vectors times A
-        G = (P.astype(np.float32) @ A.transpose(1, 0, 2).reshape(3, 3 * h).astype(np.float32)).reshape(len(P), h, 3)
-        G += ((H[:, :3, 3] - self.origin) / self.cell).astype(np.float32)
+        A_all = A.transpose(1, 0, 2).reshape(3, 3 * h).astype(np.float32)
+        G = ((P - o).astype(np.float32) @ A_all).reshape(len(P), h, 3)
+        G += ((H[:, :3, :3] @ o + H[:, :3, 3] - self.origin) / self.cell).astype(np.float32)
         np.clip(G, 0, (s - 1).astype(np.float32), out=G)  # off the grid -> its empty border
         c = G.astype(np.int32)  # truncation is floor from 0 up; int32 holds max_cells
         s32 = s.astype(np.int32)

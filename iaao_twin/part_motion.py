@@ -376,7 +376,8 @@ def coarse_scores(hyps: list[np.ndarray], P: np.ndarray, Pn: np.ndarray, tree: c
 
     Only the moved points that NearGrid cannot rule out go to the KD-tree: most hypotheses put most points
     in empty space (41083: 6-9 % of 2.6 million moved points may have a neighbour), and asking the tree
-    about all of them cost 2-3 s per call, a third of its discovery stage. The counts are the same."""
+    about all of them cost 2-3 s per call, a third of its discovery stage. The counts equal the plain ones
+    (all six calls checked on 41083, and both benches' results)."""
     H = np.stack(hyps)  # (h, 4, 4)
     pi, hi = np.nonzero(neighbours.NearGrid(tree.data, tau).maybe_moved(P, H))
     R = H[hi, :3, :3]
@@ -385,4 +386,3 @@ def coarse_scores(hyps: list[np.ndarray], P: np.ndarray, Pn: np.ndarray, tree: c
     ok = np.isfinite(d)
     cos = np.einsum("kc,kc->k", Qn[np.where(ok, j, 0)], np.einsum("kij,kj->ki", R, Pn[pi]))
     return np.bincount(hi[ok & (cos > 0.5)], minlength=len(hyps))
-

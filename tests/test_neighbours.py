@@ -2,6 +2,7 @@
 (which asks the KD-tree only about the places NearGrid keeps) counts what a plain KD-tree count gives."""
 
 import numpy as np
+import pytest
 from scipy.spatial import cKDTree
 
 from iaao_twin import neighbours, part_motion
@@ -18,16 +19,17 @@ def _brute_scores(hyps, P, Pn, tree, Qn, tau):
     return np.array(out)
 
 
-def test_near_grid_keeps_every_place_with_a_point_within_the_radius():
+@pytest.mark.parametrize("offset", [0.0, 1e5])  # 100 km from the origin: float32 cells must not lose points
+def test_near_grid_keeps_every_place_with_a_point_within_the_radius(offset):
     rng = np.random.default_rng(0)
-    cloud = rng.random((2000, 3)) * [1.0, 0.5, 0.2]
+    cloud = rng.random((2000, 3)) * [1.0, 0.5, 0.2] + offset
     radius = 0.02
     tree = cKDTree(cloud)
     # places at exactly the radius, just inside, and random ones
     u = rng.normal(size=(6000, 3))
     u /= np.linalg.norm(u, axis=1, keepdims=True)
     near = cloud[rng.integers(0, len(cloud), 6000)] + u * radius * rng.choice([0.999, 1.0], 6000)[:, None]
-    places = np.concatenate([near, rng.random((20000, 3)) * 1.4 - 0.2])
+    places = np.concatenate([near, rng.random((20000, 3)) * 1.4 - 0.2 + offset])
     within = np.isfinite(tree.query(places, distance_upper_bound=radius * (1 + 1e-9))[0])
     for max_cells in (2 ** 24, 500):  # a grid too large for max_cells gets wider cells and stays exact
         grid = neighbours.NearGrid(cloud, radius, max_cells=max_cells)
