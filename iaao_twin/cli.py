@@ -11,6 +11,7 @@ import argparse
 import importlib
 import os
 import sys
+import types
 
 from . import __version__
 from .errors import UserError
@@ -49,6 +50,15 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def skip_open3d_ml() -> None:
+    """Keep `import open3d` from loading its bundled Open3D-ML, which no command uses: its datasets import
+    scikit-learn, pandas and scipy.stats, 2.7 of open3d's 4.3 s import (measured). open3d's __init__ runs
+    `import open3d.ml`, which then finds this empty module. Only for the command's own process, and only
+    before open3d is imported: a program that imports iaao_twin as a library keeps its open3d.ml."""
+    if "open3d" not in sys.modules:
+        sys.modules.setdefault("open3d.ml", types.ModuleType("open3d.ml"))
+
+
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     # open3d's and torch's idle OpenMP threads spin; on a busy 2-core machine that slowed TSDF integration
@@ -56,6 +66,7 @@ def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     # MuJoCo's offscreen rendering (verify) needs a headless GL back end; EGL works on CPU (Mesa) and GPU.
     os.environ.setdefault("MUJOCO_GL", "egl")
+    skip_open3d_ml()
     parser = build_parser()
     args = parser.parse_args(argv)
     if not getattr(args, "_run", None):

@@ -224,16 +224,13 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
     vacated_fraction or more of the triangles' corners are vacated."""
     import trimesh
 
-    o3d = import_open3d()
-
     mesh.remove_degenerate_triangles()
     mesh.remove_duplicated_triangles()
     mesh.remove_duplicated_vertices()
     mesh.remove_unreferenced_vertices()
     if len(mesh.triangles) == 0:
         return None
-    cluster, n_tri, _ = mesh.cluster_connected_triangles()
-    cluster, n_tri = np.asarray(cluster), np.asarray(n_tri)
+    cluster, n_tri = connected_pieces(np.asarray(mesh.triangles))
     main = n_tri >= keep_fraction * n_tri.max()
     keep = n_tri >= cfg.min_triangles
     small = keep & ~main
@@ -249,18 +246,50 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
         return None
     mesh.remove_triangles_by_mask(~keep[cluster])
     mesh.remove_unreferenced_vertices()
-    if cfg.max_faces is not None and len(mesh.triangles) > cfg.max_faces:
-        if len(mesh.triangles) > 3 * cfg.max_faces:
-            # merge vertices on a grid of 1.5 voxels first: quadric decimation of a 330k-triangle base
-            # mesh (64 views at 512 px) alone took 3 s
-            mesh = mesh.simplify_vertex_clustering(
-                voxel_size=1.5 * voxel_size, contraction=o3d.geometry.SimplificationContraction.Quadric)
-        mesh = mesh.simplify_quadric_decimation(target_number_of_triangles=int(cfg.max_faces))
-        mesh.remove_degenerate_triangles()
-        mesh.remove_unreferenced_vertices()
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).round().astype(np.uint8)
-    tm = trimesh.Trimesh(np.asarray(mesh.vertices), np.asarray(mesh.triangles),
-                         vertex_colors=colors if len(colors) else None, process=True)
+    if cfg.max_faces is not None and len(F) > cfg.max_faces:
+        V, F, colors = simplify(V, F, colors, cfg.max_faces)
+    tm = trimesh.Trimesh(V, F, vertex_colors=colors if len(colors) else None, process=True)
     tm.update_faces(tm.nondegenerate_faces())
     tm.remove_unreferenced_vertices()
     return tm if len(tm.faces) else None
+
+
+def connected_pieces(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pieces of a mesh whose triangles share edges: ((m,) piece index per triangle of (m, 3) vertex
+    indices, (k,) triangles per piece). The partition of open3d's cluster_connected_triangles (a 330,000-
+    triangle base: 1.15 s there, about 0.1 s here)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    m = len(triangles)
+    if m == 0:
+        return np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+    edges = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
+    key = edges[:, 0] * (int(triangles.max()) + 1) + edges[:, 1]
+    order = np.argsort(key, kind="stable")
+    tri = order // 3
+    same = key[order][1:] == key[order][:-1]  # consecutive sorted edges that are one edge: join their triangles
+    graph = coo_matrix((np.ones(int(same.sum()), dtype=np.int8), (tri[:-1][same], tri[1:][same])), shape=(m, m))
+    _, piece = connected_components(graph, directed=False)
+    return piece, np.bincount(piece)
+
+
+def simplify(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, max_faces: int
+             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Quadric edge-collapse decimation to about max_faces triangles (fast-simplification).
+
+    vertices (n, 3), triangles (m, 3), colors (n, 3) uint8 (or (0, 3)) -> the same for the simplified mesh;
+    each new vertex takes the colour of the nearest old one. open3d's simplify_quadric_decimation took 5.3
+    s on a cabinet's three parts (after vertex clustering the 330,000-triangle base), this 1.0 s, with the
+    same Chamfer distance to the undecimated meshes within 0.001.
+    """
+    import fast_simplification
+    from scipy.spatial import cKDTree
+
+    V, F = fast_simplification.simplify(np.asarray(vertices, np.float64), np.asarray(triangles, np.int64),
+                                        target_count=int(max_faces))
+    if len(colors):
+        colors = colors[cKDTree(vertices).query(V)[1]]
+    return V, F.astype(np.int64), colors

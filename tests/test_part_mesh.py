@@ -190,3 +190,47 @@ def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
     assert not (_dist_to(ghost, with_test.vertices) < 1.5 * VOXEL).any()  # the start never saw it
     assert not (_dist_to(rider, without.vertices) < 1.5 * VOXEL).any()
     assert _covered(with_test, _face_samples(two_boxes()[1][0], (0, -1, 0)), 1.5 * VOXEL) > 0.9
+
+
+def test_connected_pieces_are_open3ds_edge_connected_pieces():
+    import open3d as o3d
+
+    from iaao_twin.part_mesh import connected_pieces
+
+    # two spheres, a box and a lone triangle; the box shares only a vertex with the lone triangle, which
+    # does not join them (pieces share edges), and the spheres touch nothing
+    parts = [trimesh.creation.icosphere(2), trimesh.creation.icosphere(1).apply_translation((3, 0, 0)),
+             trimesh.creation.box((1, 1, 1)).apply_translation((0, 3, 0))]
+    mesh = trimesh.util.concatenate(parts)
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.faces)
+    corner = F[-1, 0]
+    V = np.vstack([V, V[corner] + (0, 0, 1), V[corner] + (0, 1, 1)])
+    F = np.vstack([F, [corner, len(V) - 2, len(V) - 1]])
+    F = F[np.random.default_rng(0).permutation(len(F))]
+    piece, n_tri = connected_pieces(F)
+    assert sorted(n_tri.tolist()) == sorted([1, 12, 80, 320])
+    assert np.array_equal(np.bincount(piece), n_tri)
+    m3 = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(V), o3d.utility.Vector3iVector(F))
+    ref, ref_n, _ = m3.cluster_connected_triangles()
+    pairs = np.unique(np.stack([np.asarray(ref), piece], 1), axis=0)
+    assert len(pairs) == len(np.asarray(ref_n)) == len(n_tri)  # one piece here for each piece there
+    empty_piece, empty_n = connected_pieces(np.zeros((0, 3), dtype=np.int64))
+    assert len(empty_piece) == 0 and len(empty_n) == 0
+
+
+def test_simplify_keeps_the_surface_and_its_colours():
+    from scipy.spatial import cKDTree
+
+    from iaao_twin.part_mesh import simplify
+
+    sphere = trimesh.creation.icosphere(5)  # 20,480 triangles
+    V = np.asarray(sphere.vertices)
+    colors = np.where(V[:, :1] > 0, [[255, 0, 0]], [[0, 0, 255]]).astype(np.uint8)  # red east, blue west
+    V2, F2, c2 = simplify(V, np.asarray(sphere.faces), colors, 2000)
+    assert 1900 <= len(F2) <= 2000 and len(c2) == len(V2) and c2.dtype == np.uint8
+    assert np.abs(np.linalg.norm(V2, axis=1) - 1).max() < 0.01  # still on the unit sphere
+    far = np.abs(V2[:, 0]) > 0.05
+    assert np.all(c2[far, 0] == np.where(V2[far, 0] > 0, 255, 0))
+    assert cKDTree(V2).query(V)[0].max() < 0.2  # no region lost (vertices about 0.11 apart)
+    V3, F3, c3 = simplify(V, np.asarray(sphere.faces), np.zeros((0, 3), np.uint8), 2000)
+    assert len(c3) == 0 and len(F3) <= 2000
