@@ -651,12 +651,9 @@ def _moved_pixels(sd: StateData, moved: np.ndarray) -> np.ndarray:
 def _pixel_labels(sd: StateData, labels: np.ndarray) -> list[np.ndarray]:
     """(H, W) part index per pixel for every view of a state (-1 = none), from the Gaussians' labels."""
     V, H, W = sd.images.depth_m.shape
-    out = [np.full(H * W, -1, dtype=np.int32) for _ in range(V)]
-    lab = labels[sd.pixel_to_gauss]
-    for v in range(V):
-        sel = sd.samples.view == v
-        out[v][sd.samples.pixel[sel]] = lab[sel]
-    return [o.reshape(H, W) for o in out]
+    out = np.full(V * H * W, -1, dtype=np.int32)
+    out[sd.samples.view.astype(np.int64) * H * W + sd.samples.pixel] = labels[sd.pixel_to_gauss]
+    return list(out.reshape(V, H, W))
 
 
 def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, lab_e, motions, G, voxel,
