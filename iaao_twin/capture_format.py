@@ -144,8 +144,14 @@ def validate_images(state: CaptureState) -> None:
         any_depth |= bool(np.any(d > 0))
         state.load_mask(i)
     if not any_depth:
-        raise UserError(f"state {state.name}: every depth image is zero or invalid; "
-                        "depth must be 16-bit PNG in millimetres with 0 = no measurement")
+        raise empty_depth_error(state.name)
+
+
+def empty_depth_error(state_name: str) -> UserError:
+    """The error for a state whose depth images are all zero or invalid (validate_images, and
+    gaussians.backproject_state, which reads every image of a reconstruction once)."""
+    return UserError(f"state {state_name}: every depth image is zero or invalid; "
+                     "depth must be 16-bit PNG in millimetres with 0 = no measurement")
 
 
 def load_capture(root: Path, check_images: bool = True) -> Capture:

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .cameras import backproject
-from .capture_format import CaptureState
+from .capture_format import CaptureState, empty_depth_error
 from .depth_filter import DepthFilterConfig, denoise
 from .errors import UserError
 
@@ -136,6 +136,8 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
     Pixels at depth discontinuities (relative jump > edge_rel) and grazing pixels (|cos| of the view angle
     < min_cos) are dropped: their depth is the least reliable on a real sensor.
     The estimated noise of each view (pixel footprints, nan = unknown) is in the returned images.
+    Raises UserError for a missing, unreadable or wrongly sized image, or a state without depth: this is
+    where reconstruct reads and checks its images.
     """
     V = len(state.frames)
     depths = np.zeros((V, state.h, state.w), dtype=np.float32)
@@ -192,6 +194,8 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
             out["pixel"].append(idx.astype(np.int64))
     finally:
         pool.shutdown(cancel_futures=True)
+    if not np.any(depths > 0):
+        raise empty_depth_error(state.name)
     if not out["points"]:
         raise UserError(f"state {state.name}: no object pixel has valid depth in any view; "
                         "check the depth PNGs (millimetres, 0 = no measurement) and the masks")

@@ -29,14 +29,12 @@ from .joints import transform_points
 
 def pixels(points: np.ndarray, obs: StateImages, v: int):
     """Pixel rows, columns and depths (n,) of world points (n, 3) in view v of `obs` (cameras.project),
-    and (n,) bool: in front of the camera and inside the image (rows and columns count only there)."""
+    and (n,) bool: in front of the camera and inside the image (rows and columns are 0 elsewhere)."""
     H, W = obs.depth_m.shape[1:]
     uv, z = project(points, obs.K_cv, obs.T_world_cam_gl[v])
-    ok = z > 1e-6
-    uv = np.floor(np.where(ok[:, None], uv, 0)).astype(np.int64)
-    u, r = uv[:, 0], uv[:, 1]
-    ok &= (u >= 0) & (u < W) & (r >= 0) & (r < H)
-    return r, u, z, ok
+    u, r = np.floor(uv[:, 0]), np.floor(uv[:, 1])
+    ok = (z > 1e-6) & (u >= 0) & (u < W) & (r >= 0) & (r < H)
+    return np.where(ok, r, 0).astype(np.int64), np.where(ok, u, 0).astype(np.int64), z, ok
 
 
 def free_space_depth(obs: StateImages, v: int, radius_px: int = 2, rounds: int = 3) -> np.ndarray:
@@ -86,15 +84,17 @@ def visibility_votes(points: np.ndarray, obs: StateImages, margin: float,
     free = np.zeros(len(points), dtype=np.int32)
     occ = np.zeros(len(points), dtype=np.int32)
     P = points.astype(np.float64)
+    W = obs.depth_m.shape[2]
     for v in range(obs.depth_m.shape[0]):
         r, u, z, ok = pixels(P, obs, v)
         idx = np.flatnonzero(ok)
+        lin = r[idx] * W + u[idx]
         depth = free_space_depth(obs, v) if dropouts == "far" else obs.depth_m[v]
-        d = depth[r[idx], u[idx]]
+        d = depth.reshape(-1)[lin]
         if obs.mask is None:
             background = d <= 0
         else:
-            background = ~obs.mask[v, r[idx], u[idx]]
+            background = ~obs.mask[v].reshape(-1)[lin]
         measured = ~background & (d > 0)
         zi = z[idx]
         free[idx] += (background | (measured & (d > zi + margin))).astype(np.int32)

@@ -164,7 +164,8 @@ def _quiet_open3d() -> None:
 def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     notes: list[str] = []
     with timer("load"):
-        cap = load_capture(Path(cfg.capture))
+        # the images are read and checked once, by the gaussians stage (validate_images read them all too)
+        cap = load_capture(Path(cfg.capture), check_images=False)
     with timer("gaussians"):
         data, voxel = _stage_gaussians(cap, cfg)
     for name, d in data.items():
