@@ -289,7 +289,9 @@ def simplify(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, ma
     from scipy.spatial import cKDTree
 
     V, F = fast_simplification.simplify(np.asarray(vertices, np.float64), np.asarray(triangles, np.int64),
-                                        target_count=int(max_faces))
+                                        target_count=int(max_faces), preserve_border=True)
+    if len(F) > max_faces:  # mostly border (thin strips): the border must give way too
+        V, F = fast_simplification.simplify(V, F, target_count=int(max_faces))
     if len(colors):
         colors = colors[cKDTree(vertices).query(V)[1]]
     return V, F.astype(np.int64), colors
