@@ -281,9 +281,10 @@ def simplify(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, ma
     """Quadric edge-collapse decimation to about max_faces triangles (fast-simplification).
 
     vertices (n, 3), triangles (m, 3), colors (n, 3) uint8 (or (0, 3)) -> the same for the simplified mesh;
-    each new vertex takes the colour of the nearest old one. open3d's simplify_quadric_decimation took 5.3
-    s on a cabinet's three parts (after vertex clustering the 330,000-triangle base), this 1.0 s, with the
-    same Chamfer distance to the undecimated meshes within 0.001.
+    each new vertex takes the colour of the nearest old one. Border edges stay where the budget allows:
+    slide walls continue a drawer from its border (12085's CD-m 9.7 without, 8.6 with; README, Stage 9).
+    open3d's simplify_quadric_decimation took 5.3 s on a cabinet's three parts (after vertex clustering the
+    330,000-triangle base), this 1.0 s, as close to the unsimplified meshes or closer.
     """
     import fast_simplification
     from scipy.spatial import cKDTree
