@@ -234,3 +234,29 @@ def test_simplify_keeps_the_surface_and_its_colours():
     assert cKDTree(V2).query(V)[0].max() < 0.2  # no region lost (vertices about 0.11 apart)
     V3, F3, c3 = simplify(V, np.asarray(sphere.faces), np.zeros((0, 3), np.uint8), 2000)
     assert len(c3) == 0 and len(F3) <= 2000
+
+
+def _border_vertices(V, F):
+    e = np.sort(np.r_[F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]], axis=1)
+    edges, count = np.unique(e, axis=0, return_counts=True)
+    return V[np.unique(edges[count == 1])]
+
+
+def test_simplify_keeps_an_open_sheets_border():
+    from scipy.spatial import cKDTree
+
+    from iaao_twin.part_mesh import simplify
+
+    # a wavy open sheet (a drawer wall's last seen rim is such a border): 28,322 triangles -> 1,000
+    n = 120
+    x, y = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    z = 0.02 * np.sin(6 * x) * np.cos(5 * y) + np.random.default_rng(0).normal(0, 0.0005, x.shape)
+    V = np.c_[x.ravel(), y.ravel(), z.ravel()]
+    i = np.arange(n * n).reshape(n, n)
+    F = np.r_[np.c_[i[:-1, :-1].ravel(), i[1:, :-1].ravel(), i[:-1, 1:].ravel()],
+              np.c_[i[1:, :-1].ravel(), i[1:, 1:].ravel(), i[:-1, 1:].ravel()]]
+    V2, F2, _ = simplify(V, F, np.zeros((0, 3), np.uint8), 1000)
+    assert len(F2) <= 1000
+    B0, B = _border_vertices(V, F), _border_vertices(V2, F2)
+    assert len(B) == len(B0) == 4 * (n - 1)  # every border vertex kept, none moved
+    assert cKDTree(B0).query(B)[0].max() == 0
