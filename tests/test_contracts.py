@@ -61,3 +61,17 @@ def test_atomic_output_dir_leaves_nothing_on_error(tmp_path):
     with pytest.raises(UserError, match="not empty"):
         with atomic_output_dir(out):
             pass
+
+
+def test_the_cli_imports_open3d_without_its_ml_bundle():
+    import subprocess
+    import sys
+
+    code = ("import sys; from iaao_twin.cli import skip_open3d_ml; skip_open3d_ml(); import open3d as o3d; "
+            "m = o3d.geometry.TriangleMesh.create_box(); m.compute_vertex_normals(); "
+            "v = o3d.pipelines.integration.ScalableTSDFVolume(voxel_length=0.01, sdf_trunc=0.02, "
+            "color_type=o3d.pipelines.integration.TSDFVolumeColorType.RGB8); "
+            "print(len(m.triangles), 'sklearn' in sys.modules, 'pandas' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["12", "False", "False"]
