@@ -269,8 +269,8 @@ def connected_pieces(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     edges = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1).astype(np.int64)
     key = edges[:, 0] * (int(triangles.max()) + 1) + edges[:, 1]
     order = np.argsort(key, kind="stable")
-    tri = order // 3
-    same = key[order][1:] == key[order][:-1]  # consecutive sorted edges that are one edge: join their triangles
+    tri, k = order // 3, key[order]
+    same = k[1:] == k[:-1]  # consecutive sorted edges that are one edge: join their triangles
     graph = coo_matrix((np.ones(int(same.sum()), dtype=np.int8), (tri[:-1][same], tri[1:][same])), shape=(m, m))
     _, piece = connected_components(graph, directed=False)
     return piece, np.bincount(piece)

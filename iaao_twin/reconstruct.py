@@ -640,21 +640,23 @@ def _fit_joints(P, Pn, lab_s, Qn, tree_q, lab_e, motions, parents, voxel, end_vi
     return joints, names, dropped
 
 
+def _per_pixel(sd: StateData, per_gauss: np.ndarray, fill) -> np.ndarray:
+    """(V, H, W): every pixel of every view of a state takes the value (per_gauss (n_gauss,)) of the Gaussian
+    its sample fused into; pixels without a sample take fill."""
+    V, H, W = sd.images.depth_m.shape
+    out = np.full(V * H * W, fill, dtype=per_gauss.dtype)
+    out[sd.samples.view.astype(np.int64) * H * W + sd.samples.pixel] = per_gauss[sd.pixel_to_gauss]
+    return out.reshape(V, H, W)
+
+
 def _moved_pixels(sd: StateData, moved: np.ndarray) -> np.ndarray:
     """(V, H, W) bool: pixels whose sample fused into a moved Gaussian."""
-    V, H, W = sd.images.depth_m.shape
-    out = np.zeros(V * H * W, dtype=bool)
-    sel = moved[sd.pixel_to_gauss]
-    out[sd.samples.view[sel].astype(np.int64) * H * W + sd.samples.pixel[sel]] = True
-    return out.reshape(V, H, W)
+    return _per_pixel(sd, moved, False)
 
 
 def _pixel_labels(sd: StateData, labels: np.ndarray) -> list[np.ndarray]:
     """(H, W) part index per pixel for every view of a state (-1 = none), from the Gaussians' labels."""
-    V, H, W = sd.images.depth_m.shape
-    out = np.full(V * H * W, -1, dtype=np.int32)
-    out[sd.samples.view.astype(np.int64) * H * W + sd.samples.pixel] = labels[sd.pixel_to_gauss]
-    return list(out.reshape(V, H, W))
+    return list(_per_pixel(sd, labels.astype(np.int32), -1))
 
 
 def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, lab_e, motions, G, voxel,
