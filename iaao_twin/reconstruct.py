@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 
 from . import gaussians as gs
 from . import (axis_snap, global_align, ground_cap, hinge_flip, hinge_search, joint_fit, kinematic_tree, moving_parts,
-               neighbours, part_labels, part_mesh, part_motion, slide_walls, summary_plot)
+               neighbours, part_labels, part_mesh, part_motion, slide_cavity, slide_walls, summary_plot)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -670,6 +670,8 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
                                         state_images={name: d.images for name, d in data.items()})
     _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes,
                      up=np.array([0.0, 0.0, 1.0]) if close_bottom else None)
+    _line_cavities(meshes, data, lab_s, lab_e, T_se, voxel, names, joints, notes,
+                   up=np.array([0.0, 0.0, 1.0]) if close_bottom else None)
     if close_bottom and 0 in meshes:
         pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
         rgb = (255 * col).round().astype(np.uint8)
@@ -724,6 +726,34 @@ def _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, name
         floor = f", a floor of {sw.n_floor} cells under them" if sw.n_floor else ""
         notes.append(f"{j.child}: its walls continued {sw.length:.3g} units into the body along its slide "
                      f"({sw.n_columns} columns no camera saw{floor}; see slide_walls)")
+
+
+def _line_cavities(meshes, data, lab_s, lab_e, T_se, voxel, names, joints, notes, up=None) -> None:
+    """Add to the base's mesh the unseen cavity each sliding part runs in (slide_cavity), in place."""
+    if 0 not in meshes:
+        return
+    import trimesh
+
+    base_pts = base_rgb = None
+    views = [(data["start"].images, np.eye(4)), (data["end"].images, np.linalg.inv(T_se[0]))]
+    for j in joints:
+        if j.type != "prismatic" or j.parent != names[0] or j.child not in names:
+            continue
+        k = names.index(j.child)
+        if k not in meshes:
+            continue
+        if base_pts is None:
+            base_pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
+            base_rgb = (255 * col).round().astype(np.uint8)
+        part_pts = _part_points(data, lab_s, lab_e, k, T_se[k])[0]
+        offset = slide_cavity.closed_offset(part_pts, base_pts, j.direction, (0.0, j.value_end - j.value_start))
+        cav = slide_cavity.slide_cavity(meshes[k].vertices, j.direction, offset, base_pts, base_rgb, views,
+                                        voxel, up=up)
+        if cav is None:
+            continue
+        meshes[0] = trimesh.util.concatenate([meshes[0], cav])
+        notes.append(f"base: the cavity {j.child} slides in lined where no camera saw it ({cav.area:.3g} "
+                     f"square units, {'start' if offset == 0.0 else 'end'} position; see slide_cavity)")
 
 
 def _part_points(data, lab_s, lab_e, k, T_se):
