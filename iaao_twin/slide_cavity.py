@@ -38,6 +38,7 @@ class SlideCavityConfig:
     min_cells: int = 9  # smaller unseen regions of a face are dropped
     box_quantile: float = 0.002  # the part's box: these quantiles of its vertices on each axis
     min_enclosed: float = 0.5  # a face is lined when the base was seen in its plane over this much of its width
+    enclosure_voxels: float = 4.0  # ... or this far outside its plane
 
 
 def box_axes(direction: np.ndarray, points: np.ndarray, up: np.ndarray | None) -> np.ndarray:
@@ -85,17 +86,18 @@ def slide_cavity(part_vertices: np.ndarray, direction: np.ndarray, offset: float
     hi = np.quantile(local, 1 - cfg.box_quantile, axis=0)
     gap, margin = cfg.gap_voxels * voxel, cfg.margin_voxels * voxel
     base_local = np.asarray(base_points, float) @ A.T
-    inside = np.all((base_local[:, [1, 2]] >= lo[[1, 2]] - margin) & (base_local[:, [1, 2]] <= hi[[1, 2]] + margin), 1)
-    inside &= (base_local[:, 0] >= lo[0]) & (base_local[:, 0] <= hi[0])
+    along = (base_local[:, 0] >= lo[0]) & (base_local[:, 0] <= hi[0])
     pieces = []
     for axis in (1, 2):  # the walls of the run: the faces along the slide
-        a, b = [i for i in range(3) if i != axis]
+        a, b = [i for i in range(3) if i != axis]  # a = 0, the slide; b, the face's width
         na, nb = (np.maximum(1, np.ceil((hi[[a, b]] - lo[[a, b]]) / voxel)).astype(int)).tolist()
-        width = b  # the face's axis across the slide (a is the slide, axis 0)
         for side in (-1, 1):
             level = (lo[axis] - gap) if side < 0 else (hi[axis] + gap)
-            near = base_local[inside & (np.abs(base_local[:, axis] - level) <= gap + margin), width]
-            bins = np.unique(np.floor((near - lo[width]) / voxel).astype(int))
+            # the body's surface seen in the face's plane or just outside it (the front edge of a shelf under
+            # a drawer, `enclosure_voxels` deep: the panel's thickness)
+            out = side * (base_local[:, axis] - level)
+            w = base_local[along & (out >= -gap - margin) & (out <= cfg.enclosure_voxels * voxel), b]
+            bins = np.unique(np.floor((w - lo[b]) / voxel).astype(int))
             if np.count_nonzero((bins >= 0) & (bins < nb)) < cfg.min_enclosed * nb:
                 continue  # the body shows no panel in this face's plane: nothing says it is enclosed
             ia, ib = np.meshgrid(np.arange(na), np.arange(nb), indexing="ij")
