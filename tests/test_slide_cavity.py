@@ -66,7 +66,8 @@ def test_a_cabinet_compartment_is_lined_on_its_shelf_walls_and_ceiling():
     assert _faces_at(cav, 2, DRAWER[1][2] + VOXEL) > 0.7 * footprint  # the ceiling
     for y in (DRAWER[0][1] - VOXEL, DRAWER[1][1] + VOXEL):  # both walls
         assert _faces_at(cav, 1, y) > 0.5 * (DRAWER[1][0] - DRAWER[0][0]) * (DRAWER[1][2] - DRAWER[0][2])
-    assert np.all(cav.vertices[:, 0] <= DRAWER[1][0] + 1e-9)  # nothing in front of the drawer
+    # nothing outside the body but under the front panel's 1 cm overhang: in front of it, cameras see through
+    assert np.all(cav.vertices[:, 0] <= 0.25 + 2 * VOXEL + 1e-9)
 
 
 def test_a_table_drawer_gets_only_the_top_and_a_drawer_in_plain_sight_nothing():
