@@ -746,9 +746,11 @@ def _line_cavities(meshes, data, lab_s, lab_e, T_se, voxel, names, joints, notes
             base_pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
             base_rgb = (255 * col).round().astype(np.uint8)
         part_pts = _part_points(data, lab_s, lab_e, k, T_se[k])[0]
-        offset = slide_cavity.closed_offset(part_pts, base_pts, j.direction, (0.0, j.value_end - j.value_start))
-        cav = slide_cavity.slide_cavity(meshes[k].vertices, j.direction, offset, base_pts, base_rgb, views,
-                                        voxel, up=up)
+        moved = j.value_end - j.value_start
+        offset = slide_cavity.closed_offset(part_pts, base_pts, j.direction, (0.0, moved))
+        opens = float(np.sign(moved)) if offset == 0.0 else -float(np.sign(moved))
+        cav = slide_cavity.slide_cavity(meshes[k].vertices, j.direction, offset, opens, base_pts, base_rgb,
+                                        views, voxel, up=up)
         if cav is None:
             continue
         meshes[0] = trimesh.util.concatenate([meshes[0], cav])

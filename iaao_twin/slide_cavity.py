@@ -37,8 +37,9 @@ class SlideCavityConfig:
     margin_voxels: float = 2.0  # depth tolerance of the seen-through / seen-surface tests
     min_cells: int = 9  # smaller unseen regions of a face are dropped
     box_quantile: float = 0.002  # the part's box: these quantiles of its vertices on each axis
-    min_enclosed: float = 0.5  # a face is lined when the base was seen in its plane over this much of its width
+    min_enclosed: float = 0.3  # a face is lined when the base was seen in its plane over this much of its width
     enclosure_voxels: float = 4.0  # ... or this far outside its plane
+    front_fraction: float = 0.2  # the part's front, left out of its cross-section: this much of its length
 
 
 def box_axes(direction: np.ndarray, points: np.ndarray, up: np.ndarray | None) -> np.ndarray:
@@ -64,13 +65,15 @@ def closed_offset(part_points: np.ndarray, base_points: np.ndarray, direction: n
     return min(offsets, key=lambda o: abs(c + o))
 
 
-def slide_cavity(part_vertices: np.ndarray, direction: np.ndarray, offset: float, base_points: np.ndarray,
+def slide_cavity(part_vertices: np.ndarray, direction: np.ndarray, offset: float, opens: float,
+                 base_points: np.ndarray,
                  base_colors: np.ndarray | None, views: list[tuple[StateImages, np.ndarray]], voxel: float,
                  up: np.ndarray | None = None, config: SlideCavityConfig | None = None):
     """A trimesh.Trimesh lining the part's box where no view observed it, or None.
 
     part_vertices : (n, 3) the part's mesh vertices, start world; offset : the displacement along
-    `direction` (unit, start world) that puts them at the most-closed position (closed_offset).
+    `direction` (unit, start world) that puts them at the most-closed position (closed_offset); opens: +1
+    when the part opens along `direction`, -1 when against it.
     base_points (m, 3) / base_colors (m, 3) uint8 or None: the base's points of both states, start world.
     views : [(state images, T_obs_from_start (4, 4))]: every state's images and the map from the start
     world into that state's world for the BASE's places (the end state: the base's motion, inverted).
@@ -84,6 +87,13 @@ def slide_cavity(part_vertices: np.ndarray, direction: np.ndarray, offset: float
     local = (V + offset * A[0]) @ A.T
     lo = np.quantile(local, cfg.box_quantile, axis=0)
     hi = np.quantile(local, 1 - cfg.box_quantile, axis=0)
+    # across the slide the cavity is as wide as the part's body, not its front: a drawer's front panel
+    # overlaps the body's edges (the built-in cabinet's by 1 cm), and a box that wide lies in the panels
+    s = opens * local[:, 0]
+    body = local[s <= s.max() - cfg.front_fraction * (hi[0] - lo[0])]
+    if len(body) >= 4:
+        lo[1:] = np.quantile(body[:, 1:], cfg.box_quantile, axis=0)
+        hi[1:] = np.quantile(body[:, 1:], 1 - cfg.box_quantile, axis=0)
     gap, margin = cfg.gap_voxels * voxel, cfg.margin_voxels * voxel
     base_local = np.asarray(base_points, float) @ A.T
     along = (base_local[:, 0] >= lo[0]) & (base_local[:, 0] <= hi[0])

@@ -58,7 +58,7 @@ def test_a_cabinet_compartment_is_lined_on_its_shelf_walls_and_ceiling():
     pts, verts, views = _observe(body, _drawer())
     shelf_top = (np.abs(pts[:, 2] - 0.21) < 0.004) & (np.abs(pts[:, 0]) < 0.2) & (np.abs(pts[:, 1]) < 0.17)
     assert not shelf_top.any()  # no camera sees the shelf the drawer stands on
-    cav = slide_cavity(verts, SLIDE, 0.0, pts, None, views, VOXEL, up=UP)
+    cav = slide_cavity(verts, SLIDE, 0.0, 1.0, pts, None, views, VOXEL, up=UP)
     assert cav is not None
     footprint = (DRAWER[1][0] - DRAWER[0][0]) * (DRAWER[1][1] - DRAWER[0][1])
     floor = _faces_at(cav, 2, DRAWER[0][2] - VOXEL)
@@ -74,7 +74,7 @@ def test_a_table_drawer_gets_only_the_top_and_a_drawer_in_plain_sight_nothing():
     legs = [_box((x - 0.02, y - 0.02, 0), (x + 0.02, y + 0.02, 0.38)) for x in (-0.23, 0.23) for y in (-0.22, 0.22)]
     table = legs + [_box((-0.25, -0.24, 0.38), (0.25, 0.24, 0.4))]
     pts, verts, views = _observe(table, [_box(*DRAWER)])
-    cav = slide_cavity(verts, SLIDE, 0.0, pts, None, views, VOXEL, up=UP)
+    cav = slide_cavity(verts, SLIDE, 0.0, 1.0, pts, None, views, VOXEL, up=UP)
     assert cav is not None
     footprint = (DRAWER[1][0] - DRAWER[0][0]) * (DRAWER[1][1] - DRAWER[0][1])
     assert _faces_at(cav, 2, DRAWER[1][2] + VOXEL) > 0.7 * footprint  # the table top's underside
@@ -82,7 +82,7 @@ def test_a_table_drawer_gets_only_the_top_and_a_drawer_in_plain_sight_nothing():
     # a box on a table top, sliding along it in plain sight: its sides are seen, its bottom is the top
     top = [_box((-0.4, -0.3, 0.18), (0.4, 0.3, 0.2))]
     pts, verts, views = _observe(top, [_box((-0.1, -0.1, 0.2), (0.1, 0.1, 0.3))])
-    cav = slide_cavity(verts, SLIDE, 0.0, pts, None, views, VOXEL, up=UP)
+    cav = slide_cavity(verts, SLIDE, 0.0, 1.0, pts, None, views, VOXEL, up=UP)
     assert cav is None or cav.area < 0.05 * 0.2 * 0.1
 
 
