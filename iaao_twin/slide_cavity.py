@@ -7,15 +7,23 @@ and the Chamfer distance of the static part counts it as missing at its full dis
 seen panel: the built-in cabinet's shelf under its drawer, seen from neither side, was 97 % of its CD-s
 (4.48; 0.86 with the drawer's own closed mesh added to the base, in a probe).
 
-The part's box (its mesh's extent along the slide, the world's up and the third axis) is placed where the
-part is most inside the body: of its two observed positions, the one whose centre lies nearer the base's
-centre along the slide. On each face of that box, a grid of cells `gap_voxels` outside it is tested
-against every view of both states (`moving_parts.visibility_votes`): a cell that some view saw through,
-or saw a surface at, is known; the others were never observed, and they are the cavity. The part's own
-seen faces (a drawer's front, its open top in plain sight) are known and get nothing; a lid lifted off
-its pot leaves the pot's inside in view and gets nothing there. Regions of fewer than `min_cells` cells
-are dropped. The cavity is a grid of squares one voxel wide, added to the base's mesh, coloured like the
-nearest base point; the twin's notes say how much was added.
+The part's box is placed where the part is most inside the body: of its two observed positions, the one
+whose centre lies nearer the base's centre along the slide. Its axes are the slide, the world's up and
+their cross product; along the slide it spans the whole part, across it only the part's body (its rear
+`1 - front_fraction`): a drawer's front panel overlaps the body's edges (the built-in cabinet's by 1 cm),
+and a box that wide would lie inside the body's panels. Only the four faces along the slide are lined
+(floor, walls, ceiling: the faces across it are the part's front, in plain sight, and its back, where a
+body's back panel lies a panel's thickness behind the seen outside anyway), and a face only where the
+body shows that it is enclosed there: base surface seen within a few voxels of the face's plane, over
+`min_enclosed` of its width (a shelf's front edge under a drawer, the frame around it: the built-in
+cabinet's shelf at 32 x 256 px 0.34; 20411's table drawer hangs under the top, and its floor's plane shows
+0.1).
+On such a face a grid of cells `gap_voxels` outside the box is tested against every view of both states
+(`moving_parts.visibility_votes`): a cell that some view saw through, or saw a surface at, is known; the
+others were never observed, and they are the cavity. A lid lifted off its pot gets nothing: its faces along
+its lift are its rim, in plain sight. Regions of fewer than `min_cells` cells are dropped. The cavity is a
+grid of squares one voxel wide, added to the base's mesh, coloured like the nearest base point; the twin's
+notes say how much was added.
 """
 
 from __future__ import annotations
