@@ -701,17 +701,21 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     return parts
 
 
+def _slides(joints, names, meshes):
+    """(joint, part index) of every prismatic joint between the base and a part that has a mesh."""
+    for j in joints:
+        if j.type == "prismatic" and j.parent == names[0] and j.child in names:
+            k = names.index(j.child)
+            if k in meshes:
+                yield j, k
+
+
 def _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes,
                      up=None) -> None:
     """Add to each sliding part's mesh the walls it hid inside the body (slide_walls), in place; up: the
     world's up with gravity (a horizontal slide's floor), else None."""
     base_pts = base_nrm = None
-    for j in joints:
-        if j.type != "prismatic" or j.parent != names[0] or j.child not in names:
-            continue
-        k = names.index(j.child)
-        if k not in meshes:
-            continue
+    for j, k in _slides(joints, names, meshes):
         if base_pts is None:
             base_pts, base_nrm, _ = _part_points(data, lab_s, lab_e, 0, T_se[0])
         views = [slide_walls.StateView(data["start"].images, pixel_labels["start"], np.eye(4), 0.0),
@@ -736,12 +740,7 @@ def _line_cavities(meshes, data, lab_s, lab_e, T_se, voxel, names, joints, notes
 
     base_pts = base_rgb = None
     views = [(data["start"].images, np.eye(4)), (data["end"].images, np.linalg.inv(T_se[0]))]
-    for j in joints:
-        if j.type != "prismatic" or j.parent != names[0] or j.child not in names:
-            continue
-        k = names.index(j.child)
-        if k not in meshes:
-            continue
+    for j, k in _slides(joints, names, meshes):
         if base_pts is None:
             base_pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
             base_rgb = (255 * col).round().astype(np.uint8)
