@@ -68,6 +68,9 @@ def test_a_cabinet_compartment_is_lined_on_its_shelf_walls_and_ceiling():
         assert _faces_at(cav, 1, y) > 0.5 * (DRAWER[1][0] - DRAWER[0][0]) * (DRAWER[1][2] - DRAWER[0][2])
     # nothing outside the body but under the front panel's 1 cm overhang: in front of it, cameras see through
     assert np.all(cav.vertices[:, 0] <= 0.25 + 2 * VOXEL + 1e-9)
+    # without gravity the box's axes come from the part's own extent across the slide: the same faces
+    free = slide_cavity(verts, SLIDE, 0.0, 1.0, pts, None, views, VOXEL, up=None)
+    assert free is not None and abs(free.area - cav.area) < 0.02 * cav.area
 
 
 def test_a_table_drawer_gets_only_the_top_and_a_drawer_in_plain_sight_nothing():
