@@ -668,15 +668,16 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
     meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel,
                                         state_images={name: d.images for name, d in data.items()})
-    _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes,
-                     up=np.array([0.0, 0.0, 1.0]) if close_bottom else None)
-    _line_cavities(meshes, data, lab_s, lab_e, T_se, voxel, names, joints, notes,
-                   up=np.array([0.0, 0.0, 1.0]) if close_bottom else None)
+    up = np.array([0.0, 0.0, 1.0]) if close_bottom else None
+    # the base's points of both states and the views of its places, for the slide walls, cavities and cap
+    base_pts, base_nrm, base_col = _part_points(data, lab_s, lab_e, 0, T_se[0])
+    base_rgb = (255 * base_col).round().astype(np.uint8)
+    base_views = [(data["start"].images, np.eye(4)), (data["end"].images, np.linalg.inv(T_se[0]))]
+    _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, T_se, voxel, names, joints, notes, up=up)
+    _line_cavities(meshes, data, lab_s, lab_e, T_se, base_pts, base_rgb, base_views, voxel, names, joints, notes,
+                   up=up)
     if close_bottom and 0 in meshes:
-        pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
-        rgb = (255 * col).round().astype(np.uint8)
-        views = [(data["start"].images, np.eye(4)), (data["end"].images, np.linalg.inv(T_se[0]))]
-        bottom = ground_cap.ground_cap(pts, rgb, views, voxel)
+        bottom = ground_cap.ground_cap(base_pts, base_rgb, base_views, voxel)
         if bottom is not None:
             import trimesh
 
@@ -710,14 +711,12 @@ def _slides(joints, names, meshes):
                 yield j, k
 
 
-def _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, names, joints, notes,
+def _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, T_se, voxel, names, joints, notes,
                      up=None) -> None:
-    """Add to each sliding part's mesh the walls it hid inside the body (slide_walls), in place; up: the
-    world's up with gravity (a horizontal slide's floor), else None."""
-    base_pts = base_nrm = None
+    """Add to each sliding part's mesh the walls it hid inside the body (slide_walls), in place; base_pts /
+    base_nrm (n, 3): the base's points and normals of both states, start world; up: the world's up with
+    gravity (a horizontal slide's floor), else None."""
     for j, k in _slides(joints, names, meshes):
-        if base_pts is None:
-            base_pts, base_nrm, _ = _part_points(data, lab_s, lab_e, 0, T_se[0])
         views = [slide_walls.StateView(data["start"].images, pixel_labels["start"], np.eye(4), 0.0),
                  slide_walls.StateView(data["end"].images, pixel_labels["end"], np.linalg.inv(T_se[k]),
                                        j.value_end - j.value_start)]
@@ -732,24 +731,22 @@ def _continue_slides(meshes, data, pixel_labels, lab_s, lab_e, T_se, voxel, name
                      f"({sw.n_columns} columns no camera saw{floor}; see slide_walls)")
 
 
-def _line_cavities(meshes, data, lab_s, lab_e, T_se, voxel, names, joints, notes, up=None) -> None:
-    """Add to the base's mesh the unseen cavity each sliding part runs in (slide_cavity), in place."""
+def _line_cavities(meshes, data, lab_s, lab_e, T_se, base_pts, base_rgb, base_views, voxel, names, joints,
+                   notes, up=None) -> None:
+    """Add to the base's mesh the unseen cavity each sliding part runs in (slide_cavity), in place;
+    base_pts (n, 3) / base_rgb (n, 3) uint8: the base's points of both states, start world; base_views:
+    [(state images, T_obs_from_start)] for the base's places."""
     if 0 not in meshes:
         return
     import trimesh
 
-    base_pts = base_rgb = None
-    views = [(data["start"].images, np.eye(4)), (data["end"].images, np.linalg.inv(T_se[0]))]
     for j, k in _slides(joints, names, meshes):
-        if base_pts is None:
-            base_pts, _, col = _part_points(data, lab_s, lab_e, 0, T_se[0])
-            base_rgb = (255 * col).round().astype(np.uint8)
         part_pts = _part_points(data, lab_s, lab_e, k, T_se[k])[0]
         moved = j.value_end - j.value_start
         offset = slide_cavity.closed_offset(part_pts, base_pts, j.direction, (0.0, moved))
-        opens = float(np.sign(moved)) if offset == 0.0 else -float(np.sign(moved))
-        cav = slide_cavity.slide_cavity(meshes[k].vertices, j.direction, offset, opens, base_pts, base_rgb,
-                                        views, voxel, up=up)
+        opened = moved if offset == 0.0 else 0.0  # the other observed position
+        cav = slide_cavity.slide_cavity(meshes[k].vertices, j.direction, offset, float(np.sign(opened - offset)),
+                                        base_pts, base_rgb, base_views, voxel, up=up)
         if cav is None:
             continue
         meshes[0] = trimesh.util.concatenate([meshes[0], cav])
