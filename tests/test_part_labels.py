@@ -133,3 +133,43 @@ def test_a_smooth_patch_no_motion_explains_takes_one_moving_label_and_the_base_k
     # a label not allowed for a point is not given to it
     allowed[5 * 20 + 12, 1] = False
     assert part_labels._patch_vote(graph, normals, lab, free, allowed)[5 * 20 + 12] == 2
+
+
+def test_a_rail_that_slid_along_itself_is_no_evidence_for_the_base():
+    # a rail on the floor (x in [0, 0.3]) slides 0.15 along x; in the end state only x in [0.15, 0.3]
+    # is seen (the rest went into a body). Its start points at x in [0.15, 0.3] land on the end rail in
+    # place: only the base's motion explains them, though they are the rail's. Where sliding them 2 tau
+    # either way keeps them on the end rail, they count as explained by the slide too. Not so a base rail
+    # whose slid place the end cameras saw through (lifted 0.5 above the floor they see), nor a base edge
+    # across the slide.
+    obs, _, _ = _floor_scene()
+    x = np.arange(0.0, 0.3001, 0.005)
+    rail_s = np.c_[x, np.zeros_like(x), np.zeros_like(x)]
+    rail_e = rail_s[x >= 0.15 - 1e-9]
+    xb = np.arange(-0.3, -0.1999, 0.005)  # shorter than the slide: slid, it lands beside itself
+    lifted = np.c_[xb, np.full_like(xb, 0.2), np.full_like(xb, 0.5)]
+    yb = np.arange(0.0, 0.1001, 0.005)
+    edge = np.c_[np.full_like(yb, -0.4), yb, np.zeros_like(yb)]
+    P = np.vstack([rail_s, lifted, edge])
+    Q = np.vstack([rail_e, lifted, edge])
+    Pn, Qn = np.tile([0.0, 0, 1], (len(P), 1)), np.tile([0.0, 0, 1], (len(Q), 1))
+    slide = np.eye(4)
+    slide[0, 3] = 0.15
+    motions, tau = [np.eye(4), slide], 0.02
+    fits = part_labels._fits(P, Pn, cKDTree(Q), Qn, motions, tau)
+    out = part_labels._slid_onto_itself(P, Pn, cKDTree(Q), Qn, fits, motions, motions, obs, 0.01, tau)
+    n_r, n_l = len(rail_s), len(lifted)
+    static_only = fits[:, 0] & ~fits[:, 1]
+    assert static_only[:n_r][x > 0.175].all()  # the rail's overlap: the base's motion alone explains it
+    inner = (x > 0.17 + 1e-9) & (x < 0.28 - 1e-9)
+    assert out[:n_r, 1][inner].all() and out[:n_r, 0][inner].all()
+    assert not out[:n_r, 1][x > 0.2 + 0.09].any()  # its end: slid back it leaves the end rail
+    assert static_only[n_r:].all()  # the lifted rail and the edge fit the base only...
+    assert not out[n_r:, 1].any()  # ...and still do
+    # the same where the end cameras saw a surface in front of the lifted rail's slid place: marked
+    hidden = gs.StateImages(depth_m=np.full((2, 64, 64), 0.4, np.float32), mask=obs.mask, rgb=obs.rgb,
+                            K_cv=obs.K_cv, T_world_cam_gl=obs.T_world_cam_gl)
+    out_h = part_labels._slid_onto_itself(P, Pn, cKDTree(Q), Qn, fits, motions, motions, hidden, 0.01, tau)
+    inner_l = (xb > -0.28 + 1e-9) & (xb < -0.22 - 1e-9)
+    assert out_h[n_r:n_r + n_l, 1][inner_l].all()
+    assert not out_h[n_r + n_l:, 1].any()  # the edge across the slide never
