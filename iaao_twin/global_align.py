@@ -217,7 +217,8 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
                  max_tilt_deg: float = 10.0, tie: float = 0.01,
                  support_gate: float = 0.1, ground_tol: float = 2.5, ground_gate: float = 0.1,
                  ambiguity: float = 0.05, distinct_deg: float = 10.0, max_alternatives: int = 3,
-                 least_turn_share: float = 0.5, least_turn_support: float = 0.5) -> AlignResult:
+                 least_turn_share: float = 0.5, least_turn_support: float = 0.5,
+                 distinct_shift: float = 0.05) -> AlignResult:
     """Find T_start_from_end locked on the base (see the module docstring).
 
     pts_s, nrm_s : (n, 3) start-state points and normals; pts_e, nrm_e : (m, 3) end-state ones.
@@ -225,8 +226,10 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     ground_tol : voxels a fit may lift the object off the ground (the ground estimate is within 1.3);
     ground_gate : ground heights differing by more than this fraction of the height are not trusted.
     ambiguity, distinct_deg, max_alternatives : which other turns are returned as alternatives;
-    least_turn_share, least_turn_support : the least turn that lands at least least_turn_support of the best
-    support is one too when it explains least_turn_share of the best's points.
+    least_turn_share, least_turn_support : the least motion (the least travel of the points) that lands at
+    least least_turn_support of the best support is one too when it explains least_turn_share of the best's
+    points, and it turns by more than distinct_deg or carries the points more than distinct_shift of the
+    object's size apart from every other.
     """
     rng = np.random.default_rng(seed)
 
@@ -319,6 +322,13 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     def distinct(T):
         return all(rotation_angle_deg(T[:3, :3] @ U[:3, :3].T) > distinct_deg for U in [best] + alternatives)
 
+    def travel(T):  # how far T carries the end's points: the least motion between the captures
+        return float(np.mean(np.linalg.norm(ce @ T[:3, :3].T + T[:3, 3] - ce, axis=1)))
+
+    def apart(T):  # T puts the end's points more than distinct_shift of the size away from every other's
+        return all(np.mean(np.linalg.norm((ce @ T[:3, :3].T + T[:3, 3]) - (ce @ U[:3, :3].T + U[:3, 3]), axis=1))
+                   > distinct_shift * size for U in [best] + alternatives)
+
     for a, T in sorted(gated, key=lambda x: -x[0]):
         if len(alternatives) < max_alternatives and a >= top - ambiguity and distinct(T):
             alternatives.append(T)
@@ -328,9 +338,13 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     # (100015's pot: 0.71 vs 0.78 for 180 degrees); the moving parts under each turn decide
     # (among the turns landing at least half as much support as the best: under depth noise 100129's
     # unturned box landed its support slab on 0.42 against 0.55 for a 90-degree turn, outside support_gate)
+    # (the least motion, not the least turn: a part as large as the body and as low slid along its
+    # slab: 12085's wire racks, 0.86 units long and down to its floor, slid 0.32, and aligning them landed
+    # more of the support slab (0.47) than the body did (0.35) under a 5-degree misalignment; turn for turn
+    # the two differ only by that slide)
     loose = [(sc[1], T) for sc, T in scored if sc[0] >= least_turn_support * best_sup] if use_ground else gated
-    a_least, T_least = min(loose, key=lambda x: rotation_angle_deg(x[1]))
-    if a_least >= least_turn_share * top and distinct(T_least):
+    a_least, T_least = min(loose, key=lambda x: travel(x[1]))
+    if a_least >= least_turn_share * top and (distinct(T_least) or apart(T_least)):
         alternatives.append(T_least)
     # fine: many points, tightening tolerance (the robust kernel leaves moved parts out)
     step = max(1, len(pts_e) // (4 * max_points))

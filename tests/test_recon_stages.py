@@ -416,6 +416,31 @@ def test_global_alignment_offers_the_least_turn_of_a_five_legged_base():
     assert min(part_motion.rotation_angle_deg(T) for T in r.alternatives) < 1.0
 
 
+def test_global_alignment_offers_the_least_motion_when_a_long_tray_slid_along_the_floor():
+    # 12085: a wire rack as long as the body, down on its floor, slid 0.32 while the whole object turned 5
+    # degrees; aligning the rack lands more of the support slab than the body does, and turn for turn the
+    # two differ only by the slide. Here a sleeve open at both ends and a tray 0.85 long on its floor,
+    # pushed 0.3 through it: the true alignment must be among those offered (the least turn alone
+    # offered the slid one)
+    rng = np.random.default_rng(11)
+    plates = lambda boxes: [_box_surface(lo, hi, 0.01, rng) for lo, hi in boxes]  # noqa: E731
+    body = plates([([0, -0.3, 0], [0.6, 0.3, 0.02]), ([0, -0.3, 0.58], [0.6, 0.3, 0.6]),
+                   ([0, -0.3, 0], [0.6, -0.28, 0.6]), ([0, 0.28, 0], [0.6, 0.3, 0.6])])
+    tray = plates([([-0.3, -0.27, 0.0], [0.55, 0.27, 0.02]), ([-0.3, -0.27, 0], [0.55, -0.26, 0.25]),
+                   ([-0.3, 0.26, 0], [0.55, 0.27, 0.25]), ([-0.32, -0.3, 0], [-0.3, 0.3, 0.6])])
+    B, BN = (np.concatenate(x) for x in zip(*body))
+    P, PN = (np.concatenate(x) for x in zip(*tray))
+    push = np.eye(4)
+    push[0, 3] = 0.3
+    M = _rigid([0, 0, np.deg2rad(5)], [0.05, 0.04, 0])
+    end_p = transform_points(M, np.r_[B, transform_points(push, P)])
+    end_n = np.r_[BN, PN] @ M[:3, :3].T
+    r = global_align.align_states(np.r_[B, P], np.r_[BN, PN], end_p, end_n, voxel=0.01)
+    errors = [(part_motion.rotation_angle_deg(M @ G), np.linalg.norm((M @ G)[:3, 3]))
+              for G in [r.T_start_from_end] + r.alternatives]
+    assert any(a < 0.5 and t < 0.005 for a, t in errors), errors
+
+
 def test_simplest_explanation_prefers_the_unturned_body():
     # two explanations of the same data: the body still with its flap opening, or the body turned round
     # with the flap's motion making up for it; both explain every moved point, the first moves less
