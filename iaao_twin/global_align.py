@@ -13,7 +13,9 @@ gravity prior the score is the fraction of points explained (the largest rigid g
 Both states stand on the same ground: a fit that lifts the object off it (vertical walls leave the
 height free, and a lid pulls it up) is refitted at the ground's height. A symmetric body explains
 several turns about as well, and a body symmetric by a turn (a five-legged chair base) carries its moving
-part along with that turn; those turns are returned as alternatives, for the moving parts to decide.
+part along with that turn; those turns are returned as alternatives, for the moving parts to decide, and
+so is the least motion that lands the support (a part as long as the body and down on its floor, slid along
+it, can land more of the support than the body: 12085's wire racks).
 """
 
 from __future__ import annotations
