@@ -98,15 +98,11 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
     Returns (labels_start (n,), labels_end (m,)), -1 = no label allowed.
     """
     inv = [np.linalg.inv(T) for T in motions]
-    tree_s, tree_e = cKDTree(ps), cKDTree(qe)
-    fits_s = _fits(ps, ns, tree_e, ne, motions, tau)
-    fits_e = _fits(qe, ne, tree_s, ns, inv, tau)
+    fits_s = _fits(ps, ns, cKDTree(qe), ne, motions, tau)
+    fits_e = _fits(qe, ne, cKDTree(ps), ns, inv, tau)
     possible_s = possible_e = None
     if visibility is not None:
         obs_s, obs_e, T_es, margin = visibility
-        fits_s = _slid_onto_itself(ps, ns, tree_e, ne, fits_s, motions, [T_es @ T for T in motions], obs_e,
-                                   margin, tau)
-        fits_e = _slid_onto_itself(qe, ne, tree_s, ns, fits_e, inv, inv, obs_s, margin, tau)
         possible_s = _possible(ps, fits_s, [T_es @ T for T in motions], obs_e, margin)
         possible_e = _possible(qe, fits_e, inv, obs_s, margin)
     out = []
@@ -132,41 +128,6 @@ def _fits(P: np.ndarray, Pn: np.ndarray, tree_other: cKDTree, Qn: np.ndarray, to
     cabinet's frame they pass."""
     return np.stack([matched(transform_points(T, P), Pn @ T[:3, :3].T, tree_other, Qn, tau, 0.5)
                      for T in to_other], 1)
-
-
-def _slid_onto_itself(P: np.ndarray, Pn: np.ndarray, tree_other: cKDTree, Qn: np.ndarray, fits: np.ndarray,
-                      to_other: list[np.ndarray], to_obs: list[np.ndarray], other_obs: StateImages, margin: float,
-                      tau: float, shift: float = 2.0, max_turn_deg: float = 0.5) -> np.ndarray:
-    """(n, L) fits with the points that only the base's motion explains, on surface that runs on along a
-    sliding part's slide, counted as explained by that part too.
-
-    Such a point also lands on the other state's surface when slid `shift` tau either way along the slide
-    (normals agreeing): a wall, a rail or a wire along it. Staying put proves nothing there: the part's
-    own surface along its slide lands on itself too wherever the part still covers its old place in the
-    other state (12085's wire racks, 0.86 units long, slid 0.32: their rear halves matched themselves in
-    place and went to the base, its CD-s 3.16). Which of the two it is, the surface graph decides from
-    the points around it. P, Pn (n, 3): this state's points and normals; tree_other / Qn: the other
-    state's; to_other: each label's motion into the other state (0 = the base); prismatic motions turn
-    less than max_turn_deg and slide at least 2 tau."""
-    out = fits
-    static_only = fits[:, 0] & (fits.sum(1) == 1)
-    for k in range(1, len(to_other)):
-        T = to_other[k]
-        turn = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
-        length = float(np.linalg.norm(T[:3, 3]))
-        if turn > max_turn_deg or length < 2 * tau:
-            continue
-        d = T[:3, 3] / length
-        cand = np.flatnonzero(static_only)
-        for sign in (-1.0, 1.0):
-            cand = cand[matched(P[cand] + sign * shift * tau * d, Pn[cand], tree_other, Qn, tau, 0.5)]
-        if len(cand):  # where the part's motion takes them, the other state saw no free space
-            free, occ = visibility_votes(transform_points(to_obs[k], P[cand]), other_obs, margin)
-            cand = cand[~((free >= 2) & (free > occ))]
-        if len(cand):
-            out = out.copy() if out is fits else out
-            out[cand, k] = True
-    return out
 
 
 def _possible(points: np.ndarray, fits: np.ndarray, to_other: list[np.ndarray], other_obs: StateImages,
