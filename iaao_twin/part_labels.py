@@ -13,9 +13,6 @@ explained point along the observed surface, among the labels still allowed for t
   eroded a few rings, and explained points cut off from their label's main region are dropped;
 - a point no motion explains may only take a label whose motion carries it somewhere the other state's
   cameras did not see through (visibility), else it is left out (-1);
-- a point only the base's motion explains, on surface running on along a sliding part's slide, counts as
-  explained by that slide too (a part still covering its old place lands on itself there; see
-  _slid_onto_itself);
 - a smooth patch of points no motion explains (graph edges whose normals agree within `patch_cos`) is
   one piece of surface: its points that took a moving part's label take the moving label most of them
   reached, where that is allowed. Two labels spreading into one plane from different sides meet somewhere
