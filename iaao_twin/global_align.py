@@ -14,7 +14,7 @@ Both states stand on the same ground: a fit that lifts the object off it (vertic
 height free, and a lid pulls it up) is refitted at the ground's height. A symmetric body explains
 several turns about as well, and a body symmetric by a turn (a five-legged chair base) carries its moving
 part along with that turn; those turns are returned as alternatives, for the moving parts to decide, and
-so is the least motion that lands the support (a part as long as the body and down on its floor, slid along
+so is the least motion turned like each (a part as long as the body and down on its floor, slid along
 it, can land more of the support than the body: 12085's wire racks).
 """
 
@@ -228,10 +228,10 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     ground_tol : voxels a fit may lift the object off the ground (the ground estimate is within 1.3);
     ground_gate : ground heights differing by more than this fraction of the height are not trusted.
     ambiguity, distinct_deg, max_alternatives : which other turns are returned as alternatives;
-    least_turn_share, least_turn_support : the least motion (the least travel of the points) that lands at
-    least least_turn_support of the best support is one too when it explains least_turn_share of the best's
-    points, and it turns by more than distinct_deg or carries the points more than distinct_shift of the
-    object's size apart from every other.
+    least_turn_share, least_turn_support : the least turn that lands at least least_turn_support of the best
+    support is one too when it explains least_turn_share of the best's points, and so is the least motion
+    (the least travel of the points) among those turned within distinct_deg of each of them when it carries
+    the points more than distinct_shift of the object's size apart from every other.
     """
     rng = np.random.default_rng(seed)
 
@@ -340,14 +340,21 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     # (100015's pot: 0.71 vs 0.78 for 180 degrees); the moving parts under each turn decide
     # (among the turns landing at least half as much support as the best: under depth noise 100129's
     # unturned box landed its support slab on 0.42 against 0.55 for a 90-degree turn, outside support_gate)
-    # (the least motion, not the least turn: a part as large as the body and as low slid along its
-    # slab: 12085's wire racks, 0.86 units long and down to its floor, slid 0.32, and aligning them landed
-    # more of the support slab (0.47) than the body did (0.35) under a 5-degree misalignment; turn for turn
-    # the two differ only by that slide)
     loose = [(sc[1], T) for sc, T in scored if sc[0] >= least_turn_support * best_sup] if use_ground else gated
-    a_least, T_least = min(loose, key=lambda x: travel(x[1]))
-    if a_least >= least_turn_share * top and (distinct(T_least) or apart(T_least)):
+    a_least, T_least = min(loose, key=lambda x: rotation_angle_deg(x[1]))
+    if a_least >= least_turn_share * top and distinct(T_least):
         alternatives.append(T_least)
+    # and among the alignments turned like each of these, the least motion (the least travel of the points):
+    # a part as long as the body and down on its floor, slid along it, can land more of the support slab
+    # than the body, and turn for turn the two differ only by that slide (12085's wire racks, 0.86 units
+    # long, slid 0.32: aligning them landed 0.47 of the slab, the body 0.35, under a 5-degree misalignment).
+    # Not the least motion over all turns: a cabinet turned 70 degrees and shifted 0.36 was then taken
+    # unturned, with 7 extra parts
+    for U in [best] + alternatives:
+        same_turn = [(a, T) for a, T in loose if rotation_angle_deg(T[:3, :3] @ U[:3, :3].T) <= distinct_deg]
+        a_least, T_least = min(same_turn, key=lambda x: travel(x[1]), default=(-1.0, None))
+        if a_least >= least_turn_share * top and apart(T_least):
+            alternatives.append(T_least)
     # fine: many points, tightening tolerance (the robust kernel leaves moved parts out)
     step = max(1, len(pts_e) // (4 * max_points))
 
