@@ -27,7 +27,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from . import neighbours
-from .joints import rotation_angle_deg
+from .joints import rotation_angle_deg, transform_points
 
 
 @dataclass
@@ -325,11 +325,12 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
         return all(rotation_angle_deg(T[:3, :3] @ U[:3, :3].T) > distinct_deg for U in [best] + alternatives)
 
     def travel(T):  # how far T carries the end's points: the least motion between the captures
-        return float(np.mean(np.linalg.norm(ce @ T[:3, :3].T + T[:3, 3] - ce, axis=1)))
+        return float(np.mean(np.linalg.norm(transform_points(T, ce) - ce, axis=1)))
 
     def apart(T):  # T puts the end's points more than distinct_shift of the size away from every other's
-        return all(np.mean(np.linalg.norm((ce @ T[:3, :3].T + T[:3, 3]) - (ce @ U[:3, :3].T + U[:3, 3]), axis=1))
-                   > distinct_shift * size for U in [best] + alternatives)
+        X = transform_points(T, ce)
+        return all(np.mean(np.linalg.norm(X - transform_points(U, ce), axis=1)) > distinct_shift * size
+                   for U in [best] + alternatives)
 
     for a, T in sorted(gated, key=lambda x: -x[0]):
         if len(alternatives) < max_alternatives and a >= top - ambiguity and distinct(T):
