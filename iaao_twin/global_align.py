@@ -58,7 +58,7 @@ def to_o3d(points: np.ndarray, normals: np.ndarray | None = None):
     return pc
 
 
-def _correspondences(p, n_src, tree, dst_pts, dst_nrm, max_dist: float, min_cos: float, k: int):
+def correspondences(p, n_src, tree, dst_pts, dst_nrm, max_dist: float, min_cos: float, k: int):
     """Matches of the moved (n, 3) points p (normals n_src) for point-to-plane ICP: each takes the
     nearest of its k nearest dst neighbours within max_dist whose normal agrees (cos > min_cos).
     Returns (sel (s,) indices into p, matched dst points (s, 3), their normals (s, 3), signed plane
@@ -98,7 +98,7 @@ def icp(src_pts, src_nrm, dst_pts, dst_nrm, init: np.ndarray, max_dist: float, i
     k = min(k, len(dst_pts))
     for _ in range(iters):
         p = src_pts @ T[:3, :3].T + T[:3, 3]
-        m = _correspondences(p, src_nrm @ T[:3, :3].T, tree, dst_pts, dst_nrm, max_dist, min_cos, k)
+        m = correspondences(p, src_nrm @ T[:3, :3].T, tree, dst_pts, dst_nrm, max_dist, min_cos, k)
         if m is None:
             break
         sel, q, nq, r, w = m
@@ -129,7 +129,7 @@ def icp_params(src_pts, src_nrm, dst_pts, dst_nrm, motion, x0: np.ndarray, max_d
     for _ in range(iters):
         T = motion(x)
         p = src_pts @ T[:3, :3].T + T[:3, 3]
-        m = _correspondences(p, src_nrm @ T[:3, :3].T, tree, dst_pts, dst_nrm, max_dist, min_cos, k)
+        m = correspondences(p, src_nrm @ T[:3, :3].T, tree, dst_pts, dst_nrm, max_dist, min_cos, k)
         if m is None:
             break
         sel, q, nq, r, w = m

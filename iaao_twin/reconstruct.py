@@ -23,8 +23,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import gaussians as gs
-from . import (axis_snap, global_align, ground_cap, hinge_flip, hinge_search, joint_fit, kinematic_tree, moving_parts,
-               neighbours, part_labels, part_mesh, part_motion, slide_cavity, slide_walls, summary_plot)
+from . import (axis_snap, global_align, ground_cap, hinge_flip, hinge_search, hinge_valley, joint_fit,
+               kinematic_tree, moving_parts, neighbours, part_labels, part_mesh, part_motion, slide_cavity,
+               slide_walls, summary_plot)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -223,6 +224,12 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             sel = lab_s == k
             sel[found[k - 1].idx_start] = True
             motions[k] = part_motion.refine_motion(S.points[sel], S.normals[sel], Q, Qn, motions[k], voxel)
+            valley = hinge_valley.scan_hinge(motions[k], S.points[sel], S.normals[sel], Q, Qn, voxel)
+            if valley is not None:
+                motions[k] = valley.T
+                notes.append(f"part_{k}: its pivot slid {valley.pivot_shift:.3g} units along the line the surfaces "
+                             f"pin down least (share on the other state's surface {valley.score_before:.3f} -> "
+                             f"{valley.score_after:.3f}; see hinge_valley)")
             if cfg.refine_2d3d and sel.any() and (lab_e == k).any():
                 from . import refine_2d3d
 
@@ -360,7 +367,8 @@ def _explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, mi
                  and np.count_nonzero(moved_e[p.idx_end]) >= min_points]
         _claim_moved(parts, S.points, S.normals, Q, Qn, moved_s, moved_e, voxel)
     _shortest_slides(parts, S.points, S.normals, Q, Qn, moved_s, moved_e, voxel, seed=cfg.seed)
-    return Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e), hidden=hidden)
+    return Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e, voxel),
+                       hidden=hidden)
 
 
 def _claim_moved(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, near: float = 3.0) -> None:
@@ -459,20 +467,45 @@ def _shortest_slides(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, gain: 
 
 
 def explanation_cost(G: np.ndarray, parts: list[moving_parts.MovingPart], P: np.ndarray, moved_s: np.ndarray,
-                     moved_e: np.ndarray) -> tuple[float, float]:
+                     moved_e: np.ndarray, voxel: float | None = None) -> tuple[float, float]:
     """(unexplained, travel) of moving parts found under the global alignment G (4, 4): the fraction of
     all points that moved (moved_s (n,), moved_e (m,)) but no part explains, and the mean distance the
-    start points P (n, 3) travel in the world between the captures."""
+    start points P (n, 3) travel in the world between the captures. With the voxel, the points of the
+    smaller of two touching parts that turn alike count as unexplained (_pieces_turned_alike)."""
     got_s, got_e = np.zeros(len(moved_s), bool), np.zeros(len(moved_e), bool)
     T_world = np.repeat(np.linalg.inv(G)[None], len(P), axis=0)  # start world -> end world, per point
-    for p in parts:
+    pieces = set() if voxel is None else _pieces_turned_alike(parts, P, voxel)
+    for k, p in enumerate(parts):
+        T_world[p.idx_start] = np.linalg.inv(G) @ p.T
+        if k in pieces:
+            continue
         got_s[p.idx_start] = True
         got_e[p.idx_end] = True
-        T_world[p.idx_start] = np.linalg.inv(G) @ p.T
     unexplained = (np.count_nonzero(moved_s & ~got_s) + np.count_nonzero(moved_e & ~got_e)) / (
         len(moved_s) + len(moved_e))
     X = np.einsum("nij,nj->ni", T_world[:, :3, :3], P) + T_world[:, :3, 3]
     return unexplained, float(np.mean(np.linalg.norm(X - P, axis=1)))
+
+
+def _pieces_turned_alike(parts: list[moving_parts.MovingPart], P: np.ndarray, voxel: float,
+                         alike_deg: float = 0.5, turned_deg: float = 5.0, touch: float = 2.0) -> set[int]:
+    """Indices of the smaller part of every pair of parts that touch (start points within `touch` voxels)
+    and turn alike (their rotations within alike_deg, each turned more than turned_deg) yet move apart
+    (not one motion): one rigid body cut in pieces slid along itself. A long lid under a base alignment
+    slid along the base's length is explained in two such pieces (103100's stapler misaligned: 68.84 deg
+    both, 0.23 apart), and they explained more moved points than the lid as one body under the true
+    alignment; two parts of one object turning alike and sliding on each other are rare."""
+    out: set[int] = set()
+    for i, a in enumerate(parts):
+        for j in range(i + 1, len(parts)):
+            b = parts[j]
+            if min(rotation_angle_deg(a.T), rotation_angle_deg(b.T)) <= turned_deg or \
+                    rotation_angle_deg(a.T[:3, :3].T @ b.T[:3, :3]) > alike_deg:
+                continue
+            d, _ = neighbours.query(cKDTree(P[a.idx_start]), P[b.idx_start], distance_upper_bound=touch * voxel)
+            if np.isfinite(d).any():
+                out.add(i if len(a.idx_start) < len(b.idx_start) else j)
+    return out
 
 
 def simplest(explanations: list[Explanation], tie: float = 0.01) -> int:

@@ -467,6 +467,39 @@ def test_simplest_explanation_prefers_the_unturned_body():
     assert simplest([turned, lost]) == 0
 
 
+def test_a_lid_explained_in_two_slid_pieces_loses_to_the_lid_as_one():
+    # a long lid turned 69 degrees: one explanation moves it as one body but leaves 2 % of the moved points
+    # unexplained, the other cuts it in two touching pieces that turn alike and slide apart along its
+    # length and explains every moved point (103100's stapler under a base alignment slid along the base)
+    from iaao_twin.reconstruct import Explanation, explanation_cost, simplest
+
+    rng = np.random.default_rng(4)
+    voxel = 0.01
+    P, _ = _box_surface([0.0, -0.1, 0.0], [1.2, 0.1, 0.03], voxel, rng)
+    lid = np.flatnonzero(P[:, 2] > 0.0)
+    moved = np.zeros(len(P), bool)
+    moved[lid] = True
+    turn = joint_transform("revolute", [1.2, 0.0, 0.0], [0, 1, 0], np.deg2rad(69))
+    slid = _rigid([0, 0, 0], turn[:3, :3] @ [0.1, 0.0, 0.0]) @ turn
+    front, back = lid[P[lid, 0] < 0.6], lid[P[lid, 0] >= 0.6]
+
+    def explain(parts):
+        return Explanation(np.eye(4), parts, None, None, *explanation_cost(np.eye(4), parts, P, moved, moved,
+                                                                          voxel))
+
+    whole = explain([moving_parts.MovingPart(turn, lid[len(lid) // 50:], lid[len(lid) // 50:], 100)])
+    pieces = explain([moving_parts.MovingPart(turn, back, back, 100), moving_parts.MovingPart(slid, front, front, 50)])
+    assert whole.unexplained == pytest.approx(0.02 * len(lid) / len(P), rel=0.1)
+    assert pieces.unexplained > 0.3 * len(lid) / len(P)  # the smaller piece does not count
+    assert simplest([pieces, whole]) == 1
+    # without the rule (no voxel) the pieces explained more and won
+    assert explanation_cost(np.eye(4), pieces.parts, P, moved, moved)[0] == 0.0
+    # two touching parts turning differently (a lid and a flap on it) both count
+    flap = explain([moving_parts.MovingPart(turn, back, back, 100),
+                    moving_parts.MovingPart(_rigid([0, 0.5, 0], [0, 0, 0]) @ turn, front, front, 50)])
+    assert flap.unexplained == 0.0
+
+
 def test_a_closed_lid_is_hidden_not_moved_and_still_found():
     # a lid 10 cm above the floor at the start lies on it at the end, seen by one camera from above: the
     # open lid's place is empty at the end (moved), the closed lid lies where no start camera could look
