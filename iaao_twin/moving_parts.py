@@ -278,12 +278,17 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
     return parts, rem_s, rem_e
 
 
-def _least_swap(cands, S: np.ndarray, tie: float = 0.3, overlap: float = 0.5):
-    """The best-scoring (score, h, T, in_s, in_e) of cands, unless a hypothesis scoring within `tie` of it
-    explains the same end points from other start points and moves them less: then that one. Two identical
-    drawers can swap places in the data (41083: start drawer 3 onto end drawer 2, 0.75 units, scored 15,100
-    against 11,100 for drawer 2's own 0.15 slide onto the same end points); alternatives that explain the
-    same start points too are estimates of one part's motion, and the score decides between them.
+def _least_swap(cands, S: np.ndarray, tie: float = 0.3, overlap: float = 0.5, swap_share: float = 0.5):
+    """The best-scoring (score, h, T, in_s, in_e) of cands, unless it is a swap. Two identical drawers can
+    swap places in the data (41083: start drawer 3 onto end drawer 2, 0.75 units, scored 15,100 against
+    11,100 for drawer 2's own 0.15 slide onto the same end points): a hypothesis scoring within `tie` of
+    the best that explains the same end points from other start points and moves them less wins. And when
+    both swapped parts' own motions are among the candidates (one from the best's start points onto other
+    end points, one onto its end points from other start points), each scoring `swap_share` of the best
+    and moving less, the higher scoring of them wins: the two most open states of two drawers show the
+    most surface and pair best (41083 with depth noise: the swap 27,200, the drawers' own slides 18,800
+    and 18,700, 0.69 of it). Alternatives that explain the same start and end points are estimates of one
+    part's motion, and the score decides between them.
     S (n, 3): the sampled moved start points; in_s (n,) / in_e (m,) bool: the sampled start / end points
     each hypothesis explains."""
     best = max(cands, key=lambda c: c[0])
@@ -295,6 +300,15 @@ def _least_swap(cands, S: np.ndarray, tie: float = 0.3, overlap: float = 0.5):
     def frac(x: np.ndarray, y: np.ndarray) -> float:
         return np.count_nonzero(x & y) / max(1, min(np.count_nonzero(x), np.count_nonzero(y)))
 
+    others = [c for c in cands if c is not best and c[0] >= swap_share * best[0]]
+    if others:
+        d_best = displacement(best)
+        own_start = [c for c in others if frac(c[3], best[3]) > overlap and frac(c[4], best[4]) < overlap
+                     and displacement(c) < d_best]
+        own_end = [c for c in others if frac(c[4], best[4]) > overlap and frac(c[3], best[3]) < overlap
+                   and displacement(c) < d_best]
+        if own_start and own_end:
+            return max(own_start + own_end, key=lambda c: c[0])
     pick, pick_d = best, None
     for c in cands:
         if c is best or c[0] < (1 - tie) * best[0]:
