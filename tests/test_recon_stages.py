@@ -285,17 +285,20 @@ def test_tukey_weight_prefers_a_tight_fit_to_a_loose_one_with_as_many_inliers():
     assert w_loose < 0.75 * w_true
 
 
-def test_split_moving_does_not_swap_two_identical_drawers():
+@pytest.mark.parametrize("seen_share", [0.6, 0.3])
+def test_split_moving_does_not_swap_two_identical_drawers(seen_share):
     # two identical drawers side by side slide out by different amounts; "drawer A onto drawer B's end
     # place" explains as many start points as A's own slide, and more end points when more of B is seen
     # (41083: one drawer open wide at the start): of two hypotheses that explain the same end points from
-    # different start points, the smaller motion is taken
+    # different start points, the smaller motion is taken; and when the drawers' own slides explain only
+    # 0.65 of what the swap does (0.3 of the less open drawer seen; 41083 with depth noise 0.69), the swap
+    # still loses because both drawers' own motions are there, each moving less
     rng = np.random.default_rng(5)
     a, a_n = _box_surface([0.0, 0.0, 0.0], [0.06, 0.25, 0.12], 0.006, rng)  # shorter than the slides
     b, b_n = a + [0, 0.5, 0], a_n.copy()
     T_a = joint_transform("prismatic", [0, 0, 0], [1, 0, 0], 0.12)
     T_b = joint_transform("prismatic", [0, 0, 0], [1, 0, 0], 0.2)
-    seen = rng.random(len(a)) < 0.6  # A seen more than B at the start, less at the end
+    seen = rng.random(len(a)) < seen_share  # A seen more than B at the start, less at the end
     ps, ns = np.r_[a, b[seen]], np.r_[a_n, b_n[seen]]
     qe, ne = np.r_[transform_points(T_a, a[seen]), transform_points(T_b, b)], np.r_[a_n[seen], b_n]
     swap = np.eye(4)
