@@ -64,8 +64,10 @@ def build_tree(points: np.ndarray, labels: np.ndarray, motions: list[np.ndarray]
         on_base = _touch(pts[k], trees[0], 3 * voxel)
         touching = [j for j in range(1, K)
                     if j != k and _touch(pts[k], trees[j], 3 * voxel) and not _is_ancestor(parents, k, j)]
-        off_hinge = (bool(touching) and on_base
-                     and hinge_gap(motions[k], pts[k], trees[0], 3 * voxel) > far * voxel)
+        # a hinge relative to the base that misses where k touches it (a slide has none: 45940's drawer under
+        # depth noise touched a door whose turn, undone, is a clean hinge through their contact)
+        gap = hinge_gap(motions[k], pts[k], trees[0], 3 * voxel) if touching and on_base else np.inf
+        off_hinge = far * voxel < gap < np.inf
         best, best_r = 0, r_base
         for j in touching:
             rel = np.linalg.inv(motions[j]) @ motions[k]

@@ -246,6 +246,25 @@ def test_kinematic_tree_hangs_a_part_on_the_hinge_it_turns_about_not_on_the_base
     assert kinematic_tree.build_tree(pts, labels, motions, voxel=0.01) == [-1, 0, 1]
 
 
+def test_kinematic_tree_keeps_a_drawer_that_touches_a_door_on_the_base():
+    # 45940 with depth noise: a drawer slides out beside a door; relative to the door its slide is the door's
+    # turn undone, a clean hinge, and here it passes through where they touch; a slide has no hinge relative
+    # to the base that could miss the base, so the drawer stays on the base
+    rng = np.random.default_rng(12)
+    base, _ = _box_surface([0, 0, 0], [0.5, 0.6, 0.5], 0.01, rng)
+    door, _ = _box_surface([-0.02, 0, 0.25], [0, 0.3, 0.5], 0.01, rng)
+    drawer, _ = _box_surface([0, 0.31, 0.25], [0.4, 0.6, 0.5], 0.01, rng)
+    pivot, contact = np.array([-0.01, 0.0, 0.0]), np.array([-0.01, 0.3, 0.0])
+    M_door = joint_transform("revolute", pivot, [0, 0, 1], np.deg2rad(60))
+    M_drawer = np.eye(4)
+    M_drawer[:3, 3] = (M_door[:3, :3] - np.eye(3)) @ (contact - pivot)  # the door's turn undone about the contact
+    pts = np.r_[base, door, drawer]
+    labels = np.r_[np.zeros(len(base), int), np.ones(len(door), int), np.full(len(drawer), 2)]
+    rel = np.linalg.inv(M_door) @ M_drawer
+    assert kinematic_tree.hinge_gap(rel, drawer, cKDTree(door), 0.03) < 0.03
+    assert kinematic_tree.build_tree(pts, labels, [np.eye(4), M_door, M_drawer], voxel=0.01) == [-1, 0, 0]
+
+
 def test_global_alignment_of_a_bottom_hinged_door_lying_open(tmp_path):
     # the oven's open door lies near the ground and sits in the end state's support slab: fitting that
     # slab alone dragged the base 3-4 cm off, and the front/back-symmetric body then aligned turned by
