@@ -31,7 +31,8 @@ class HingeValleyConfig:
     weak_ratio: float = 20.0  # scan when the pivot's weak direction is this many times weaker than the other
     steps: tuple[float, ...] = (3.0, 6.0, 9.0, 12.0)  # voxels along it, either way
     min_gain: float = 0.01  # a landing must put this much more of the points on the surface to replace
-    max_points: int = 3000  # the scan's sample
+    max_points: int = 2000  # the scan's sample
+    iters: int = 10  # ICP iterations from each start, at each of its two tolerances
 
 
 @dataclass
@@ -90,7 +91,7 @@ def scan_hinge(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
         for sign in (-1.0, 1.0):
             M = turn(sign * s * voxel * u)
             for k in (2.0, 1.0):
-                M = icp(Ps, Pns, Q, Qn, M, max_dist=k * voxel, iters=15, tree=tree)
+                M = icp(Ps, Pns, Q, Qn, M, max_dist=k * voxel, iters=cfg.iters, tree=tree)
             f = score(M)
             if f > best_f:
                 best_f, best_T = f, M
