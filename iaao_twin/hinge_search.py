@@ -26,7 +26,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import joint_fit, part_motion
-from .joints import joint_transform, perpendicular_basis, transform_points
+from .joints import joint_transform, perpendicular_basis
 
 
 @dataclass
@@ -51,6 +51,17 @@ class HingeSearch:
     pivot_shift: float
 
 
+def hinge_frame(T: np.ndarray, P: np.ndarray):
+    """(model, d, e1, e2, origin) of the turn (4, 4) T of the (n, 3) points P: its joint_fit model, unit
+    axis direction d (3,), two unit vectors (3,) across it and a point on it (3,); None if T is no turn."""
+    model = joint_fit.fit_joint(T, P)
+    if model is None or model.type != "revolute":
+        return None
+    d = np.asarray(model.direction, float)
+    e1, e2 = perpendicular_basis(d)
+    return model, d, e1, e2, np.asarray(model.origin, float)
+
+
 def search_hinge(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray,
                  Qn: np.ndarray, voxel: float, cfg: HingeSearchConfig = HingeSearchConfig(),
                  tree: cKDTree | None = None) -> HingeSearch | None:
@@ -59,14 +70,12 @@ def search_hinge(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndar
     T, T_parent : (4, 4) start -> end motions (start world) of the part and of its parent; P, Pn (n, 3) the
     part's start points and normals; Q, Qn (m, 3) the end state's points and normals in the start world.
     The turn is taken relative to the parent, with its axis direction fixed."""
-    model = joint_fit.fit_joint(np.linalg.inv(T_parent) @ T, P)
-    if model is None or model.type != "revolute":
+    frame = hinge_frame(np.linalg.inv(T_parent) @ T, P)
+    if frame is None:
         return None
+    model, d, e1, e2, o0 = frame
     tree = tree if tree is not None else cKDTree(Q)
     tau = 2.0 * voxel
-    d = np.asarray(model.direction, float)
-    e1, e2 = perpendicular_basis(d)
-    o0 = np.asarray(model.origin, float)
 
     def motion(x):
         """x = (pivot shift along e1, along e2 (metres), angle (rad))."""
@@ -74,9 +83,7 @@ def search_hinge(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndar
 
     def score(M, idx=slice(None)) -> float:
         """Tukey-weighted share of the points (idx) M lands on the end surface (1 = all, exactly)."""
-        dist = part_motion.matched_distance(transform_points(M, P[idx]), Pn[idx] @ M[:3, :3].T, tree, Qn, tau,
-                                            0.5)
-        return part_motion.tukey_weight(dist, tau) / len(dist)
+        return part_motion.surface_share(M, P[idx], Pn[idx], tree, Qn, tau)
 
     sub = np.random.default_rng(0).choice(len(P), min(len(P), cfg.max_points), replace=False)
     x = np.array([0.0, 0.0, model.value])

@@ -23,7 +23,8 @@ from scipy.spatial import cKDTree
 
 from . import joint_fit, part_motion
 from .global_align import correspondences, icp
-from .joints import joint_transform, perpendicular_basis, transform_points
+from .hinge_search import hinge_frame
+from .joints import joint_transform, transform_points
 
 
 @dataclass
@@ -52,14 +53,12 @@ def scan_hinge(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
 
     T (4, 4) the part's start -> end motion (start world), a turn; P, Pn (n, 3) its start points and
     normals; Q, Qn (m, 3) the end state's points and normals in the start world."""
-    model = joint_fit.fit_joint(T, P)
-    if model is None or model.type != "revolute" or len(P) < 6:
+    frame = hinge_frame(T, P) if len(P) >= 6 else None
+    if frame is None:
         return None
+    model, d, e1, e2, o0 = frame
     tree = tree if tree is not None else cKDTree(Q)
     tau = 2.0 * voxel
-    d = np.asarray(model.direction, float)
-    e1, e2 = perpendicular_basis(d)
-    o0 = np.asarray(model.origin, float)
 
     def turn(shift: np.ndarray) -> np.ndarray:
         """The fitted turn about the pivot shifted by (2,) metres along (e1, e2)."""
@@ -69,8 +68,7 @@ def scan_hinge(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
     Ps, Pns = P[sub], Pn[sub]
 
     def score(M, X=Ps, Xn=Pns) -> float:
-        dist = part_motion.matched_distance(transform_points(M, X), Xn @ M[:3, :3].T, tree, Qn, tau, 0.5)
-        return part_motion.tukey_weight(dist, tau) / len(dist)
+        return part_motion.surface_share(M, X, Xn, tree, Qn, tau)
 
     M0 = turn(np.zeros(2))
     p = transform_points(M0, Ps)

@@ -141,6 +141,13 @@ def tukey_weight(d: np.ndarray, tau: float) -> float:
     return float(np.sum((1 - (d / tau) ** 2) ** 2))
 
 
+def surface_share(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float) -> float:
+    """Tukey-weighted share (1 = all, exactly) of the (n, 3) points P, normals Pn, that the (4, 4) motion T
+    lands on the other state's surface (its KD-tree, normals Qn (m, 3)) within tau, normals agreeing."""
+    dist = matched_distance(transform_points(T, P), Pn @ T[:3, :3].T, tree, Qn, tau, 0.5)
+    return tukey_weight(dist, tau) / len(dist)
+
+
 def best_motion(S: np.ndarray, S_n: np.ndarray, E: np.ndarray, E_n: np.ndarray, target: np.ndarray,
                 target_n: np.ndarray, voxel: float, seed: int = 0, max_points: int = 800,
                 tie: float = 0.01) -> MotionFit:
