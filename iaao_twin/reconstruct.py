@@ -218,6 +218,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                              G, max_dist=1.5 * voxel, iters=30)
         Q = transform_points(G, E.points)
         Qn = E.normals @ G[:3, :3].T
+        rescanned = []
         for k in range(1, len(motions)):
             # the part's labelled points and the inliers it was found with: the labels alone left hinge-side
             # points of a door on the base at 160 px and the door axis went 0.27 -> 0.59 degrees off
@@ -227,6 +228,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             valley = hinge_valley.scan_hinge(motions[k], S.points[sel], S.normals[sel], Q, Qn, voxel)
             if valley is not None:
                 motions[k] = valley.T
+                rescanned.append(k)
                 notes.append(f"part_{k}: its pivot slid {valley.pivot_shift:.3g} units along the line the surfaces "
                              f"pin down least (share on the other state's surface {valley.score_before:.3f} -> "
                              f"{valley.score_after:.3f}; see hinge_valley)")
@@ -239,6 +241,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                 motions[k] = r.T
                 notes.append(f"part_{k}: 2D-3D refinement loss {r.loss_before:.4f} -> {r.loss_after:.4f} "
                              f"({'kept' if r.accepted else 'rejected'})")
+        _rejoin_pieces(rescanned, motions, found, lab_s, lab_e, S, Q, Qn, voxel, notes)
     with timer("hinge_flip"):
         for k in range(1, len(motions)):
             sel = lab_s == k
@@ -342,6 +345,37 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
             worked = True
         n_turns += worked
     return done[simplest(done, tie)], n_turns
+
+
+def _rejoin_pieces(rescanned: list[int], motions, found, lab_s, lab_e, S, Q, Qn, voxel: float,
+                   notes: list[str]) -> None:
+    """In place: a part whose labelled start points the new motion of a part hinge_valley moved (`rescanned`)
+    lands on the end surface at least as well as its own motion is a piece of that part, split off while its
+    motion was wrong, and joins it (103100 misaligned: 998 points of the lid's tip, found as a 1.26-unit
+    "slide" while the lid's pivot was 0.064 units off, 0.749 under their own motion, 0.932 under the lid's).
+    Parts are renumbered; the piece's inliers in `found` go to the part it joins."""
+    tree_q = cKDTree(Q) if rescanned else None
+    todo = list(rescanned)
+    while todo:
+        k = todo.pop(0)
+        for j in range(len(motions) - 1, 0, -1):
+            sel = lab_s == j
+            if j == k or not sel.any():
+                continue
+            own, theirs = (part_motion.surface_share(T, S.points[sel], S.normals[sel], tree_q, Qn, 2.0 * voxel)
+                           for T in (motions[j], motions[k]))
+            if theirs < own:
+                continue
+            notes.append(f"part_{j} ({int(sel.sum())} points) joined part_{k}: its turn, corrected, lands them on "
+                         f"the other state's surface as well as their own motion did ({theirs:.3f} vs {own:.3f})")
+            for lab in (lab_s, lab_e):
+                lab[lab == j] = k
+                lab[lab > j] -= 1
+            found[k - 1].idx_start = np.union1d(found[k - 1].idx_start, found[j - 1].idx_start)
+            found[k - 1].idx_end = np.union1d(found[k - 1].idx_end, found[j - 1].idx_end)
+            del motions[j], found[j - 1]
+            k -= j < k
+            todo = [t - (t > j) for t in todo if t != j]
 
 
 def _travel(G: np.ndarray, points: np.ndarray, n: int) -> float:

@@ -522,6 +522,39 @@ def test_a_lid_explained_in_two_slid_pieces_loses_to_the_lid_as_one():
     assert flap.unexplained == 0.0
 
 
+def test_a_piece_split_off_a_rescanned_lid_joins_it_and_a_door_stays():
+    # 103100 misaligned: the lid's tip was found as a part of its own (a long "slide") while the lid's pivot
+    # was off; once hinge_valley corrected the lid's turn, the tip's points land under it better than under
+    # their own motion and join the lid; a door turning elsewhere is left alone
+    from types import SimpleNamespace
+
+    from iaao_twin.reconstruct import _rejoin_pieces
+
+    rng = np.random.default_rng(13)
+    voxel = 0.01
+    lid, lid_n = _box_surface([0.0, -0.1, 0.0], [1.2, 0.1, 0.03], voxel, rng)
+    door, door_n = _box_surface([1.5, -0.2, 0.0], [1.52, 0.2, 0.4], voxel, rng)
+    T_lid = joint_transform("revolute", [1.2, 0.0, 0.0], [0, 1, 0], np.deg2rad(69))
+    T_door = joint_transform("revolute", [1.5, -0.2, 0.0], [0, 0, 1], np.deg2rad(50))
+    tip = lid[:, 0] < 0.2
+    T_tip = _rigid([0, 0, 0], transform_points(T_lid, lid[tip]).mean(0) - lid[tip].mean(0))  # a slide
+    P, Pn = np.r_[lid, door], np.r_[lid_n, door_n]
+    Q = np.r_[transform_points(T_lid, lid), transform_points(T_door, door)]
+    Qn = np.r_[lid_n @ T_lid[:3, :3].T, door_n @ T_door[:3, :3].T]
+    lab = np.r_[np.where(tip, 3, 1), np.full(len(door), 2)]
+    idx = [np.flatnonzero(lab == k) for k in (1, 2, 3)]
+    found = [moving_parts.MovingPart(T, i, i, len(i)) for T, i in zip((T_lid, T_door, T_tip), idx)]
+    motions, lab_s, lab_e, notes = [np.eye(4), T_lid, T_door, T_tip], lab.copy(), lab.copy(), []
+    _rejoin_pieces([1], motions, found, lab_s, lab_e, SimpleNamespace(points=P, normals=Pn), Q, Qn, voxel, notes)
+    assert len(motions) == 3 and len(found) == 2 and "part_3" in notes[0] and "joined part_1" in notes[0]
+    assert np.all(lab_s[: len(lid)] == 1) and np.all(lab_s[len(lid):] == 2) and np.array_equal(lab_s, lab_e)
+    assert np.array_equal(found[0].idx_start, np.flatnonzero(lab_s == 1))
+    # nothing rescanned: nothing joins
+    motions, lab_s = [np.eye(4), T_lid, T_door, T_tip], lab.copy()
+    _rejoin_pieces([], motions, found, lab_s, lab.copy(), SimpleNamespace(points=P, normals=Pn), Q, Qn, voxel, [])
+    assert len(motions) == 4
+
+
 def test_a_closed_lid_is_hidden_not_moved_and_still_found():
     # a lid 10 cm above the floor at the start lies on it at the end, seen by one camera from above: the
     # open lid's place is empty at the end (moved), the closed lid lies where no start camera could look
