@@ -366,8 +366,8 @@ def _rejoin_pieces(rescanned: list[int], motions, found, lab_s, lab_e, S, Q, Qn,
                            for T in (motions[j], motions[k]))
             if theirs < own:
                 continue
-            notes.append(f"part_{j} ({int(sel.sum())} points) joined part_{k}: its turn, corrected, lands them on "
-                         f"the other state's surface as well as their own motion did ({theirs:.3f} vs {own:.3f})")
+            notes.append(f"part_{j} ({int(sel.sum())} points) joined part_{k}: part_{k}'s corrected turn lands them "
+                         f"on the other state's surface as well as their own motion ({theirs:.3f} vs {own:.3f})")
             for lab in (lab_s, lab_e):
                 lab[lab == j] = k
                 lab[lab > j] -= 1
