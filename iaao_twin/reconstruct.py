@@ -196,6 +196,13 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         for p in found:
             motions.append(part_motion.refine_motion(S.points[p.idx_start], S.normals[p.idx_start], Q, Qn,
                                                      p.T, voxel))
+            first = hinge_valley.scan_hinge(motions[-1], S.points[p.idx_start], S.normals[p.idx_start], Q, Qn, voxel,
+                                            hinge_valley.HingeValleyConfig(weak_ratio=5.0,
+                                                                           steps=(3.0, 6.0, 9.0, 12.0, 15.0, 18.0)))
+            if first is not None:
+                motions[-1] = first.T
+                notes.append(f"part_{len(motions) - 1}: its inliers' pivot slid {first.pivot_shift:.3g} units along the "
+                             f"line the surfaces pin down least ({first.score_before:.3f} -> {first.score_after:.3f})")
     with timer("part_labels"):
         # 2 voxels: 3 let the labels cross the 1.4 cm gap between the cabinet's door and drawer (measured:
         # cabinet CD-m 8.0 -> 3.0, 1.5 voxels cut surfaces apart and gave 10)
