@@ -193,16 +193,19 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                          "within its own footprint, e.g. a rocker or a pressed button)")
     with timer("part_motion"):
         motions = [np.eye(4)]
-        for p in found:
-            motions.append(part_motion.refine_motion(S.points[p.idx_start], S.normals[p.idx_start], Q, Qn,
-                                                     p.T, voxel))
-            first = hinge_valley.scan_hinge(motions[-1], S.points[p.idx_start], S.normals[p.idx_start], Q, Qn, voxel,
-                                            hinge_valley.HingeValleyConfig(weak_ratio=5.0,
-                                                                           steps=(3.0, 6.0, 9.0, 12.0, 15.0, 18.0)))
+        # each turn scanned along its weakest pivot direction on the inliers it was found with, before the
+        # labels: labels made under a wrong turn favour it (41083 with depth noise: a door's pivot 0.127 units
+        # off, 0.805 -> 0.834 on its inliers, but 0.772 against 0.743 for the true turn on those labels)
+        first_scan = hinge_valley.HingeValleyConfig(weak_ratio=5.0, steps=(3.0, 6.0, 9.0, 12.0, 15.0, 18.0))
+        for k, p in enumerate(found, start=1):
+            P_k, N_k = S.points[p.idx_start], S.normals[p.idx_start]
+            motions.append(part_motion.refine_motion(P_k, N_k, Q, Qn, p.T, voxel))
+            first = hinge_valley.scan_hinge(motions[k], P_k, N_k, Q, Qn, voxel, first_scan)
             if first is not None:
-                motions[-1] = first.T
-                notes.append(f"part_{len(motions) - 1}: its inliers' pivot slid {first.pivot_shift:.3g} units along the "
-                             f"line the surfaces pin down least ({first.score_before:.3f} -> {first.score_after:.3f})")
+                motions[k] = first.T
+                notes.append(f"part_{k}: the pivot of the turn it was found with slid {first.pivot_shift:.3g} units "
+                             f"along the line the surfaces pin down least (share {first.score_before:.3f} -> "
+                             f"{first.score_after:.3f}; see hinge_valley)")
     with timer("part_labels"):
         # 2 voxels: 3 let the labels cross the 1.4 cm gap between the cabinet's door and drawer (measured:
         # cabinet CD-m 8.0 -> 3.0, 1.5 voxels cut surfaces apart and gave 10)
