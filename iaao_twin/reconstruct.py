@@ -197,15 +197,12 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         # labels: labels made under a wrong turn favour it (41083 with depth noise: a door's pivot 0.127 units
         # off, 0.805 -> 0.834 on its inliers, but 0.772 against 0.743 for the true turn on those labels)
         first_scan = hinge_valley.HingeValleyConfig(weak_ratio=5.0, steps=(3.0, 6.0, 9.0, 12.0, 15.0, 18.0))
+        tree_found = cKDTree(Q) if found else None
         for k, p in enumerate(found, start=1):
             P_k, N_k = S.points[p.idx_start], S.normals[p.idx_start]
             motions.append(part_motion.refine_motion(P_k, N_k, Q, Qn, p.T, voxel))
-            first = hinge_valley.scan_hinge(motions[k], P_k, N_k, Q, Qn, voxel, first_scan)
-            if first is not None:
-                motions[k] = first.T
-                notes.append(f"part_{k}: the pivot of the turn it was found with slid {first.pivot_shift:.3g} units "
-                             f"along the line the surfaces pin down least (share {first.score_before:.3f} -> "
-                             f"{first.score_after:.3f}; see hinge_valley)")
+            _scan_pivot(motions, k, P_k, N_k, Q, Qn, tree_found, voxel, notes, first_scan,
+                        "the pivot of the turn it was found with")
     with timer("part_labels"):
         # 2 voxels: 3 let the labels cross the 1.4 cm gap between the cabinet's door and drawer (measured:
         # cabinet CD-m 8.0 -> 3.0, 1.5 voxels cut surfaces apart and gave 10)
@@ -228,6 +225,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                              G, max_dist=1.5 * voxel, iters=30)
         Q = transform_points(G, E.points)
         Qn = E.normals @ G[:3, :3].T
+        tree_q = cKDTree(Q)  # the end surface in the start world, for this stage and those after it
         rescanned = []
         for k in range(1, len(motions)):
             # the part's labelled points and the inliers it was found with: the labels alone left hinge-side
@@ -235,13 +233,9 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             sel = lab_s == k
             sel[found[k - 1].idx_start] = True
             motions[k] = part_motion.refine_motion(S.points[sel], S.normals[sel], Q, Qn, motions[k], voxel)
-            valley = hinge_valley.scan_hinge(motions[k], S.points[sel], S.normals[sel], Q, Qn, voxel)
-            if valley is not None:
-                motions[k] = valley.T
+            if _scan_pivot(motions, k, S.points[sel], S.normals[sel], Q, Qn, tree_q, voxel, notes,
+                           hinge_valley.HingeValleyConfig(), "its pivot"):
                 rescanned.append(k)
-                notes.append(f"part_{k}: its pivot slid {valley.pivot_shift:.3g} units along the line the surfaces "
-                             f"pin down least (share on the other state's surface {valley.score_before:.3f} -> "
-                             f"{valley.score_after:.3f}; see hinge_valley)")
             if cfg.refine_2d3d and sel.any() and (lab_e == k).any():
                 from . import refine_2d3d
 
@@ -251,7 +245,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                 motions[k] = r.T
                 notes.append(f"part_{k}: 2D-3D refinement loss {r.loss_before:.4f} -> {r.loss_after:.4f} "
                              f"({'kept' if r.accepted else 'rejected'})")
-        _rejoin_pieces(rescanned, motions, found, lab_s, lab_e, S, Q, Qn, voxel, notes)
+        _rejoin_pieces(rescanned, motions, found, lab_s, lab_e, S, tree_q, Qn, voxel, notes)
     with timer("hinge_flip"):
         for k in range(1, len(motions)):
             sel = lab_s == k
@@ -266,7 +260,6 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                              "units from it explains the data too and was kept (see hinge_flip)")
     with timer("kinematic_tree"):
         tree_parents = kinematic_tree.build_tree(S.points, lab_s, motions, voxel)
-    tree_q = cKDTree(Q)  # the end surface in the start world, for the three stages below
     end_view = (data["end"].images, np.linalg.inv(G), margin)
     with timer("axis_snap"):
         if cfg.gravity and cfg.axis_snap:
@@ -357,14 +350,29 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     return done[simplest(done, tie)], n_turns
 
 
-def _rejoin_pieces(rescanned: list[int], motions, found, lab_s, lab_e, S, Q, Qn, voxel: float,
+def _scan_pivot(motions, k: int, P, Pn, Q, Qn, tree_q: cKDTree, voxel: float, notes: list[str],
+                cfg: hinge_valley.HingeValleyConfig, what: str) -> bool:
+    """In place: part k's turn (motions[k]) with its pivot scanned by hinge_valley on its (n, 3) points P,
+    normals Pn, against the end surface Q, Qn (its KD-tree tree_q); a note names `what` slid. Returns whether
+    the motion changed."""
+    found = hinge_valley.scan_hinge(motions[k], P, Pn, Q, Qn, voxel, cfg, tree=tree_q)
+    if found is None:
+        return False
+    motions[k] = found.T
+    notes.append(f"part_{k}: {what} slid {found.pivot_shift:.3g} units along the line the surfaces pin down least "
+                 f"(share on the other state's surface {found.score_before:.3f} -> {found.score_after:.3f}; see "
+                 "hinge_valley)")
+    return True
+
+
+def _rejoin_pieces(rescanned: list[int], motions, found, lab_s, lab_e, S, tree_q: cKDTree, Qn, voxel: float,
                    notes: list[str]) -> None:
     """In place: a part whose labelled start points the new motion of a part hinge_valley moved (`rescanned`)
     lands on the end surface at least as well as its own motion is a piece of that part, split off while its
     motion was wrong, and joins it (103100 misaligned: 998 points of the lid's tip, found as a 1.26-unit
     "slide" while the lid's pivot was 0.064 units off, 0.749 under their own motion, 0.932 under the lid's).
-    Parts are renumbered; the piece's inliers in `found` go to the part it joins."""
-    tree_q = cKDTree(Q) if rescanned else None
+    Parts are renumbered; the piece's inliers in `found` go to the part it joins. tree_q: the KD-tree of the
+    end surface (start world), normals Qn."""
     todo = list(rescanned)
     while todo:
         k = todo.pop(0)
@@ -540,13 +548,15 @@ def _pieces_turned_alike(parts: list[moving_parts.MovingPart], P: np.ndarray, vo
     both, 0.23 apart), and they explained more moved points than the lid as one body under the true
     alignment; two parts of one object turning alike and sliding on each other are rare."""
     out: set[int] = set()
+    turned = [rotation_angle_deg(p.T) > turned_deg for p in parts]
     for i, a in enumerate(parts):
+        tree_a = None
         for j in range(i + 1, len(parts)):
             b = parts[j]
-            if min(rotation_angle_deg(a.T), rotation_angle_deg(b.T)) <= turned_deg or \
-                    rotation_angle_deg(a.T[:3, :3].T @ b.T[:3, :3]) > alike_deg:
+            if not (turned[i] and turned[j]) or rotation_angle_deg(a.T[:3, :3].T @ b.T[:3, :3]) > alike_deg:
                 continue
-            d, _ = neighbours.query(cKDTree(P[a.idx_start]), P[b.idx_start], distance_upper_bound=touch * voxel)
+            tree_a = tree_a if tree_a is not None else cKDTree(P[a.idx_start])
+            d, _ = neighbours.query(tree_a, P[b.idx_start], distance_upper_bound=touch * voxel)
             if np.isfinite(d).any():
                 out.add(i if len(a.idx_start) < len(b.idx_start) else j)
     return out
