@@ -198,11 +198,13 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         # off, 0.805 -> 0.834 on its inliers, but 0.772 against 0.743 for the true turn on those labels)
         first_scan = hinge_valley.HingeValleyConfig(weak_ratio=5.0, steps=(3.0, 6.0, 9.0, 12.0, 15.0, 18.0))
         tree_found = cKDTree(Q) if found else None
+        rescanned = []  # the parts whose pivot a scan moved, in either stage
         for k, p in enumerate(found, start=1):
             P_k, N_k = S.points[p.idx_start], S.normals[p.idx_start]
             motions.append(part_motion.refine_motion(P_k, N_k, Q, Qn, p.T, voxel))
-            _scan_pivot(motions, k, P_k, N_k, Q, Qn, tree_found, voxel, notes, first_scan,
-                        "the pivot of the turn it was found with")
+            if _scan_pivot(motions, k, P_k, N_k, Q, Qn, tree_found, voxel, notes, first_scan,
+                           "the pivot of the turn it was found with"):
+                rescanned.append(k)
     with timer("part_labels"):
         # 2 voxels: 3 let the labels cross the 1.4 cm gap between the cabinet's door and drawer (measured:
         # cabinet CD-m 8.0 -> 3.0, 1.5 voxels cut surfaces apart and gave 10)
@@ -226,7 +228,6 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         Q = transform_points(G, E.points)
         Qn = E.normals @ G[:3, :3].T
         tree_q = cKDTree(Q)  # the end surface in the start world, for this stage and those after it
-        rescanned = []
         for k in range(1, len(motions)):
             # the part's labelled points and the inliers it was found with: the labels alone left hinge-side
             # points of a door on the base at 160 px and the door axis went 0.27 -> 0.59 degrees off
@@ -234,7 +235,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             sel[found[k - 1].idx_start] = True
             motions[k] = part_motion.refine_motion(S.points[sel], S.normals[sel], Q, Qn, motions[k], voxel)
             if _scan_pivot(motions, k, S.points[sel], S.normals[sel], Q, Qn, tree_q, voxel, notes,
-                           hinge_valley.HingeValleyConfig(), "its pivot"):
+                           hinge_valley.HingeValleyConfig(), "its pivot") and k not in rescanned:
                 rescanned.append(k)
             if cfg.refine_2d3d and sel.any() and (lab_e == k).any():
                 from . import refine_2d3d
