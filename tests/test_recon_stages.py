@@ -545,13 +545,16 @@ def test_a_piece_split_off_a_rescanned_lid_joins_it_and_a_door_stays():
     idx = [np.flatnonzero(lab == k) for k in (1, 2, 3)]
     found = [moving_parts.MovingPart(T, i, i, len(i)) for T, i in zip((T_lid, T_door, T_tip), idx)]
     motions, lab_s, lab_e, notes = [np.eye(4), T_lid, T_door, T_tip], lab.copy(), lab.copy(), []
-    _rejoin_pieces([1], motions, found, lab_s, lab_e, SimpleNamespace(points=P, normals=Pn), Q, Qn, voxel, notes)
+    tree_q = cKDTree(Q)
+    _rejoin_pieces([1], motions, found, lab_s, lab_e, SimpleNamespace(points=P, normals=Pn), tree_q, Qn, voxel,
+                   notes)
     assert len(motions) == 3 and len(found) == 2 and "part_3" in notes[0] and "joined part_1" in notes[0]
     assert np.all(lab_s[: len(lid)] == 1) and np.all(lab_s[len(lid):] == 2) and np.array_equal(lab_s, lab_e)
     assert np.array_equal(found[0].idx_start, np.flatnonzero(lab_s == 1))
     # nothing rescanned: nothing joins
     motions, lab_s = [np.eye(4), T_lid, T_door, T_tip], lab.copy()
-    _rejoin_pieces([], motions, found, lab_s, lab.copy(), SimpleNamespace(points=P, normals=Pn), Q, Qn, voxel, [])
+    _rejoin_pieces([], motions, found, lab_s, lab.copy(), SimpleNamespace(points=P, normals=Pn), tree_q, Qn, voxel,
+                   [])
     assert len(motions) == 4
 
 
