@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from . import hinge_valley, neighbours, part_motion
+from . import neighbours, part_motion
 from .cameras import project
 from .gaussians import StateImages
 from .joints import transform_points
@@ -146,22 +146,12 @@ def clusters(points: np.ndarray, idx: np.ndarray, eps: float, min_size: int) -> 
 @dataclass
 class MovingPart:
     """One rigidly moving group: T (4, 4) its motion start -> end in the start world frame;
-    idx_start / idx_end the moved points (start cloud / end cloud) that it explains; score = their count;
-    scan: the hinge_valley scan that moved its pivot when it was found, else None."""
+    idx_start / idx_end the moved points (start cloud / end cloud) that it explains; score = their count."""
 
     T: np.ndarray
     idx_start: np.ndarray
     idx_end: np.ndarray
     score: int
-    scan: hinge_valley.HingeValley | None = None
-
-
-# A turn found from correspondences can sit far along its pivot's weak line (103100 with depth noise: the
-# lid's pivot 0.36 units, 46 voxels, off): starts 3 voxels apart out to 60 keep one within ICP's reach of the
-# valley's floor (out to 18 voxels the lid stayed put); gate 5, as doors pinned by handles and frames measure
-# 6-18 and are scanned at no loss
-SCAN_REACH = 3.0  # voxels
-SEARCH_SCAN = hinge_valley.HingeValleyConfig(weak_ratio=5.0, steps=tuple(3.0 * i for i in range(1, 21)))
 
 
 def split_moving(ps: np.ndarray, ns: np.ndarray, moved_s: np.ndarray, qe: np.ndarray, ne: np.ndarray,
@@ -266,20 +256,6 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             break
         _, h, T, _, _ = _least_swap(cands, ps[sub_s])
         in_s, in_e = part_motion.inliers(ps[rem_s], ns[rem_s], qe[rem_e], ne[rem_e], T, tau, tree)
-        scan = None
-        if len(in_s) >= min_points:
-            # the winner's pivot is scanned before its inliers leave the pool: under a pivot slid along the
-            # weak line the part's far end is left over and found as pieces of other motions (103100 with
-            # depth noise: 5 extra parts, the lid's and the arm's ends mixed). Scored on the moved points
-            # within SCAN_REACH of the inliers too: the inliers alone are what the wrong turn explains and
-            # favour it (a sampled lid hinged inside its length: 5-11 voxels off, its tip left over)
-            near = rem_s[np.isfinite(neighbours.query(cKDTree(ps[rem_s[in_s]]), ps[rem_s],
-                                                      distance_upper_bound=SCAN_REACH * voxel)[0])]
-            scan = hinge_valley.scan_hinge(T, ps[near], ns[near], qe[rem_e], ne[rem_e], voxel,
-                                           SEARCH_SCAN, tree)
-            if scan is not None:
-                T = scan.T
-                in_s, in_e = part_motion.inliers(ps[rem_s], ns[rem_s], qe[rem_e], ne[rem_e], T, tau, tree)
         score, S, E = len(in_s) + len(in_e), rem_s[in_s], rem_e[in_e]
         if h < len(feats):
             feats.pop(h)
@@ -297,7 +273,7 @@ def _parts_from_hypotheses(hyps, ps, ns, rem_s, qe, ne, rem_e, voxel, min_points
             parts[ks].score += len(S)
             parts[ke].score += len(E)
         else:
-            parts.append(MovingPart(T, S, E, int(score), scan))
+            parts.append(MovingPart(T, S, E, int(score)))
         rem_s, rem_e = np.setdiff1d(rem_s, S), np.setdiff1d(rem_e, E)
     return parts, rem_s, rem_e
 
@@ -432,9 +408,8 @@ def reassign(parts: list[MovingPart], ps, ns, moved_s, qe, ne, moved_e, voxel: f
                 q = new[same]
                 q.idx_start, q.idx_end = np.union1d(q.idx_start, a), np.union1d(q.idx_end, b)
                 q.score += len(a) + len(b)
-                q.scan = q.scan or p.scan
             else:
-                new.append(MovingPart(T, a, b, int(len(a) + len(b)), p.scan))
+                new.append(MovingPart(T, a, b, int(len(a) + len(b))))
         parts = new
         if not parts:
             break

@@ -193,13 +193,18 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                          "within its own footprint, e.g. a rocker or a pressed button)")
     with timer("part_motion"):
         motions = [np.eye(4)]
-        rescanned = []  # the parts whose pivot a scan moved, in the search or in refine_motion
+        # each turn scanned along its weakest pivot direction on the inliers it was found with, before the
+        # labels: labels made under a wrong turn favour it (41083 with depth noise: a door's pivot 0.127 units
+        # off, 0.805 -> 0.834 on its inliers, but 0.772 against 0.743 for the true turn on those labels)
+        first_scan = hinge_valley.HingeValleyConfig(weak_ratio=5.0, steps=(3.0, 6.0, 9.0, 12.0, 15.0, 18.0))
+        tree_found = cKDTree(Q) if found else None
+        rescanned = []  # the parts whose pivot a scan moved, in either stage
         for k, p in enumerate(found, start=1):
-            motions.append(part_motion.refine_motion(S.points[p.idx_start], S.normals[p.idx_start], Q, Qn, p.T,
-                                                     voxel))
-            if p.scan is not None:
+            P_k, N_k = S.points[p.idx_start], S.normals[p.idx_start]
+            motions.append(part_motion.refine_motion(P_k, N_k, Q, Qn, p.T, voxel))
+            if _scan_pivot(motions, k, P_k, N_k, Q, Qn, tree_found, voxel, notes, first_scan,
+                           "the pivot of the turn it was found with"):
                 rescanned.append(k)
-                notes.append(_scan_note(k, "the pivot of the turn it was found with", p.scan))
     with timer("part_labels"):
         # 2 voxels: 3 let the labels cross the 1.4 cm gap between the cabinet's door and drawer (measured:
         # cabinet CD-m 8.0 -> 3.0, 1.5 voxels cut surfaces apart and gave 10)
@@ -355,13 +360,10 @@ def _scan_pivot(motions, k: int, P, Pn, Q, Qn, tree_q: cKDTree, voxel: float, no
     if found is None:
         return False
     motions[k] = found.T
-    notes.append(_scan_note(k, what, found))
+    notes.append(f"part_{k}: {what} slid {found.pivot_shift:.3g} units along the line the surfaces pin down least "
+                 f"(share on the other state's surface {found.score_before:.3f} -> {found.score_after:.3f}; see "
+                 "hinge_valley)")
     return True
-
-
-def _scan_note(k: int, what: str, v: hinge_valley.HingeValley) -> str:
-    return (f"part_{k}: {what} slid {v.pivot_shift:.3g} units along the line the surfaces pin down least (share "
-            f"on the other state's surface {v.score_before:.3f} -> {v.score_after:.3f}; see hinge_valley)")
 
 
 def _rejoin_pieces(rescanned: list[int], motions, found, lab_s, lab_e, S, tree_q: cKDTree, Qn, voxel: float,

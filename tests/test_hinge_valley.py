@@ -1,7 +1,6 @@
 """A long lid turned about its hinge, fitted with its pivot slid along the line that slides the turned lid
 along its own length: ICP stays there (only the lid's end faces would pull, and they are out of reach), the
-scan along the weakest direction finds the hinge; a right hinge is left alone; the parts search scans the
-turns it finds."""
+scan along the weakest direction finds the hinge; a right hinge is left alone."""
 
 from __future__ import annotations
 
@@ -65,31 +64,3 @@ def test_a_right_hinge_is_left_alone():
     for lo, hi in (((0.0, -0.1, 0.0), (1.2, 0.1, 0.03)), ((0.0, -0.15, 0.0), (0.3, 0.15, 0.3))):
         P, Pn, Q, Qn, hinge = _scene(lo, hi)
         assert scan_hinge(rotation_about(AXIS, hinge, ANGLE), P, Pn, Q, Qn, VOXEL) is None
-
-
-
-def test_the_parts_search_scans_a_found_turn_before_it_takes_its_points(monkeypatch):
-    # 103100 with depth noise: the lid's turn was found with its pivot 46 voxels along the weak line, its far
-    # end was left over and found as extra parts. Here a lid hinged inside its length (the box-edge sweeps
-    # miss the hinge), the end surface noisy: the search's winner stops off the hinge, and its scan, scored on
-    # the moved points next to its inliers, finds it before the inliers leave the pool
-    from iaao_twin import moving_parts
-
-    lid = box_between((0.0, -0.1, 0.0), (1.2, 0.1, 0.03))
-    base = box_between((0.0, -0.1, -0.05), (1.3, 0.1, -0.01))
-    hinge = np.array([0.9, 0.0, 0.0])
-    P, Pn = _samples(lid, 12000, 0)
-    B, Bn = _samples(base, 12000, 1)
-    L, Ln = _samples(lid.copy().apply_transform(rotation_about(AXIS, hinge, ANGLE)), 12000, 2)
-    Q = np.concatenate([B, L]) + np.random.default_rng(3).normal(0, 0.3 * VOXEL, (24000, 3))
-    Qn, moved_e = np.concatenate([Bn, Ln]), np.arange(24000) >= 12000
-
-    def search():
-        return moving_parts.split_moving(P, Pn, np.ones(len(P), bool), Q, Qn, moved_e, VOXEL, min_points=300)
-
-    parts = search()
-    assert len(parts) == 1 and parts[0].scan is not None and len(parts[0].idx_start) == len(P)
-    assert _off_axis(parts[0].T, P, hinge) < 0.5 * VOXEL
-    monkeypatch.setattr(moving_parts, "SCAN_REACH", 1e-9)  # scored on the inliers alone: stays off
-    stuck = search()
-    assert _off_axis(stuck[0].T, P, hinge) > 5 * VOXEL and len(stuck[0].idx_start) < 0.95 * len(P)
