@@ -24,7 +24,7 @@ from scipy.spatial import cKDTree
 from . import joint_fit, part_motion
 from .global_align import correspondences, icp
 from .hinge_search import hinge_frame
-from .joints import joint_transform, transform_points
+from .joints import joint_transform, rotation_angle_deg, transform_points
 
 
 @dataclass
@@ -34,6 +34,10 @@ class HingeValleyConfig:
     min_gain: float = 0.01  # a landing must put this much more of the points on the surface to replace
     max_points: int = 2000  # the scan's sample
     iters: int = 10  # ICP iterations from each start, at each of its two tolerances
+    # a landing turned more than this from the motion scanned is another motion, not its pivot moved: far
+    # along the line ICP can swing a door onto other surface (asym_desk with depth noise: its 50-degree
+    # door landed at 90 degrees, 0.231 units off, on the desk's side, share 0.770 -> 0.811)
+    max_turn_change_deg: float = 5.0
 
 
 @dataclass
@@ -91,13 +95,13 @@ def scan_hinge(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
             for k in (2.0, 1.0):
                 M = icp(Ps, Pns, Q, Qn, M, max_dist=k * voxel, iters=cfg.iters, tree=tree)
             f = score(M)
-            if f > best_f:
+            if f > best_f and rotation_angle_deg(T[:3, :3].T @ M[:3, :3]) <= cfg.max_turn_change_deg:
                 best_f, best_T = f, M
     if best_T is None:
         return None
     best_T = part_motion.refine_motion(P, Pn, Q, Qn, best_T, voxel)
     f_before, f_after = score(T, P, Pn), score(best_T, P, Pn)
-    if f_after < f_before + cfg.min_gain:
+    if f_after < f_before + cfg.min_gain or rotation_angle_deg(T[:3, :3].T @ best_T[:3, :3]) > cfg.max_turn_change_deg:
         return None
     shift = joint_fit.fit_joint(best_T, P)
     moved = 0.0 if shift is None else float(np.linalg.norm(np.cross(shift.origin - o0, d)))

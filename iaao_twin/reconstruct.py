@@ -192,19 +192,31 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             notes.append("moving parts sought among the points hidden in the other state too (a part moving "
                          "within its own footprint, e.g. a rocker or a pressed button)")
     with timer("part_motion"):
-        motions = [np.eye(4)]
-        # each turn scanned along its weakest pivot direction on the inliers it was found with, before the
-        # labels: labels made under a wrong turn favour it (41083 with depth noise: a door's pivot 0.127 units
-        # off, 0.805 -> 0.834 on its inliers, but 0.772 against 0.743 for the true turn on those labels)
-        first_scan = hinge_valley.HingeValleyConfig(weak_ratio=5.0, steps=(3.0, 6.0, 9.0, 12.0, 15.0, 18.0))
         tree_found = cKDTree(Q) if found else None
-        rescanned = []  # the parts whose pivot a scan moved, in either stage
-        for k, p in enumerate(found, start=1):
-            P_k, N_k = S.points[p.idx_start], S.normals[p.idx_start]
-            motions.append(part_motion.refine_motion(P_k, N_k, Q, Qn, p.T, voxel))
-            if _scan_pivot(motions, k, P_k, N_k, Q, Qn, tree_found, voxel, notes, first_scan,
-                           "the pivot of the turn it was found with"):
-                rescanned.append(k)
+        first_notes: list[str] = []
+        motions, rescanned = _found_motions(found, S, Q, Qn, tree_found, voxel, first_notes)
+        (moved_s, moved_e, pool_s, pool_e), hyps = ex.search
+        regained = _regained(found, motions, rescanned, S.points, S.normals, pool_s, Q, Qn, pool_e, tau,
+                             min_points)
+        again = None
+        if regained:
+            # the parts sought again with the scanned turns offered first: under a pivot slid along the weak
+            # line a part's far end was left over and found as pieces of other motions (103100 with depth
+            # noise: the lid's pivot 0.36 units off, its and the arm's ends 5 extra parts). Kept when fewer
+            # parts explain as much (within 1 % of the moved points): searching again where no piece had
+            # been split off gave asym_desk's noisy door some of its drawer's points (CD-m 0.44 -> 1.40)
+            again = _explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, ex.hidden, voxel, min_points,
+                             cfg, hyps=[motions[k] for k in regained] + list(hyps))
+            if len(again.parts) >= len(found) or again.unexplained > ex.unexplained + 0.01:
+                again = None
+        if again is None:
+            notes += first_notes
+        else:
+            notes.append(f"moving parts sought again with the turns of {len(regained)} part(s) whose pivot a scan "
+                         f"moved offered first ({'; '.join(first_notes)}): {len(again.parts)} part(s) explain "
+                         f"what {len(found)} did")
+            ex, found = again, again.parts
+            motions, rescanned = _found_motions(found, S, Q, Qn, tree_found, voxel, notes)
     with timer("part_labels"):
         # 2 voxels: 3 let the labels cross the 1.4 cm gap between the cabinet's door and drawer (measured:
         # cabinet CD-m 8.0 -> 3.0, 1.5 voxels cut surfaces apart and gave 10)
@@ -309,6 +321,9 @@ class Explanation:
     unexplained: float
     travel: float
     hidden: bool = False  # the parts were sought among the hidden points of both states too
+    # what the search was given, to run it again (_research): (moved_s, moved_e, pool_s, pool_e) and the
+    # feature hypotheses
+    search: tuple = ()
 
 
 def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, voxel: float,
@@ -349,6 +364,44 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
             worked = True
         n_turns += worked
     return done[simplest(done, tie)], n_turns
+
+
+def _found_motions(found: list[moving_parts.MovingPart], S, Q, Qn, tree_q: cKDTree | None, voxel: float,
+                   notes: list[str]) -> tuple[list[np.ndarray], list[int]]:
+    """The motions (4, 4) of the base (identity) and of each found part, refined on the inliers it was found
+    with, each turn scanned along its weakest pivot direction, and the parts the scan moved. Before the
+    labels: labels made under a wrong turn favour it (41083 with depth noise: a door's pivot 0.127 units
+    off, 0.805 -> 0.834 on its inliers, but 0.772 against 0.743 for the true turn on those labels)."""
+    # out to 18 voxels 103100's noisy lid (46 voxels off) stayed put; starts 3 voxels apart keep one within
+    # ICP's reach of the valley's floor
+    scan = hinge_valley.HingeValleyConfig(weak_ratio=5.0, steps=tuple(3.0 * i for i in range(1, 21)))
+    motions, rescanned = [np.eye(4)], []
+    for k, p in enumerate(found, start=1):
+        P_k, N_k = S.points[p.idx_start], S.normals[p.idx_start]
+        motions.append(part_motion.refine_motion(P_k, N_k, Q, Qn, p.T, voxel))
+        if _scan_pivot(motions, k, P_k, N_k, Q, Qn, tree_q, voxel, notes, scan,
+                       "the pivot of the turn it was found with"):
+            rescanned.append(k)
+    return motions, rescanned
+
+
+def _regained(found: list[moving_parts.MovingPart], motions, rescanned: list[int], P: np.ndarray, Pn: np.ndarray,
+              pool_s: np.ndarray, Q: np.ndarray, Qn: np.ndarray, pool_e: np.ndarray, tau: float,
+              min_points: int) -> list[int]:
+    """The parts among `rescanned` (indices into motions, found[k - 1] their search results) whose scanned
+    motion explains at least a part's worth (min_points) of the moved start points in the pool that they
+    were not found with: left over, or taken by other parts, while their pivot was wrong. P, Pn (n, 3) the
+    start points and normals, pool_s (n,) bool; Q, Qn (m, 3) the end's in the start world, pool_e (m,)."""
+    idx_s, idx_e = np.flatnonzero(pool_s), np.flatnonzero(pool_e)
+    if not rescanned or not len(idx_s) or not len(idx_e):
+        return []
+    tree = cKDTree(Q[idx_e])
+    out = []
+    for k in rescanned:
+        in_s, _ = part_motion.inliers(P[idx_s], Pn[idx_s], Q[idx_e], Qn[idx_e], motions[k], tau, tree)
+        if len(np.setdiff1d(idx_s[in_s], found[k - 1].idx_start)) >= min_points:
+            out.append(k)
+    return out
 
 
 def _scan_pivot(motions, k: int, P, Pn, Q, Qn, tree_q: cKDTree, voxel: float, notes: list[str],
@@ -402,15 +455,18 @@ def _travel(G: np.ndarray, points: np.ndarray, n: int) -> float:
     return float(np.sum(np.linalg.norm(transform_points(np.linalg.inv(G), points) - points, axis=1)) / n)
 
 
-def _explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, min_points, cfg) -> Explanation:
-    """Moving parts sought among the pools under the global alignment G (see _explain_states)."""
+def _explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, min_points, cfg,
+             hyps: list[np.ndarray] | None = None) -> Explanation:
+    """Moving parts sought among the pools under the global alignment G (see _explain_states); hyps: the
+    start -> end motions to seek them from, by default those from feature correspondences."""
     S = data["start"].g
-    hyps = []
-    if cfg.features and pool_s.any() and pool_e.any():
-        fm = part_motion.feature_motions(data["start"].images, _moved_pixels(data["start"], pool_s),
-                                         data["end"].images, _moved_pixels(data["end"], pool_e), G, voxel,
-                                         seed=cfg.seed)
-        hyps = [T for T, _ in fm]
+    if hyps is None:
+        hyps = []
+        if cfg.features and pool_s.any() and pool_e.any():
+            fm = part_motion.feature_motions(data["start"].images, _moved_pixels(data["start"], pool_s),
+                                             data["end"].images, _moved_pixels(data["end"], pool_e), G, voxel,
+                                             seed=cfg.seed)
+            hyps = [T for T, _ in fm]
     parts = moving_parts.split_moving(S.points, S.normals, pool_s, Q, Qn, pool_e, voxel, min_points,
                                       cfg.max_parts, cfg.seed, hypotheses=hyps)
     if hidden:
@@ -421,7 +477,7 @@ def _explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, mi
         _claim_moved(parts, S.points, S.normals, Q, Qn, moved_s, moved_e, voxel)
     _shortest_slides(parts, S.points, S.normals, Q, Qn, moved_s, moved_e, voxel, seed=cfg.seed)
     return Explanation(G, parts, Q, Qn, *explanation_cost(G, parts, S.points, moved_s, moved_e, voxel),
-                       hidden=hidden)
+                       hidden=hidden, search=((moved_s, moved_e, pool_s, pool_e), hyps))
 
 
 def _claim_moved(parts, P, Pn, Q, Qn, moved_s, moved_e, voxel: float, near: float = 3.0) -> None:

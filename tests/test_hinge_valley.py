@@ -9,7 +9,8 @@ import numpy as np
 import trimesh
 
 from iaao_twin import joint_fit, part_motion
-from iaao_twin.hinge_valley import scan_hinge
+from iaao_twin.hinge_valley import HingeValleyConfig, scan_hinge
+from iaao_twin.joints import rotation_angle_deg
 from iaao_twin.part_motion import rotation_about
 from test_export_fixtures import box_between
 
@@ -64,3 +65,34 @@ def test_a_right_hinge_is_left_alone():
     for lo, hi in (((0.0, -0.1, 0.0), (1.2, 0.1, 0.03)), ((0.0, -0.15, 0.0), (0.3, 0.15, 0.3))):
         P, Pn, Q, Qn, hinge = _scene(lo, hi)
         assert scan_hinge(rotation_about(AXIS, hinge, ANGLE), P, Pn, Q, Qn, VOXEL) is None
+
+
+def test_a_landing_turned_another_way_is_not_a_pivot_moved():
+    # the end shows the lid turned 78 degrees, the motion scanned turns it 69 about a pivot slid along the
+    # weak line: landings from starts along that line swing onto it (asym_desk's noisy door landed 40
+    # degrees from its turn), which is another motion, not a pivot correction
+    lo, hi = (0.0, -0.1, 0.0), (1.2, 0.1, 0.03)
+    P, Pn, _, _, hinge = _scene(lo, hi)
+    lid = box_between(lo, hi)
+    Q, Qn = _samples(lid.copy().apply_transform(rotation_about(AXIS, hinge, np.radians(78.0))), 12000, 5)
+    stuck = _slid(hinge, 8)
+    swung = scan_hinge(stuck, P, Pn, Q, Qn, VOXEL, HingeValleyConfig(weak_ratio=1.0, max_turn_change_deg=180.0))
+    assert swung is not None and rotation_angle_deg(stuck[:3, :3].T @ swung.T[:3, :3]) > 5.0
+    assert scan_hinge(stuck, P, Pn, Q, Qn, VOXEL, HingeValleyConfig(weak_ratio=1.0)) is None
+
+
+def test_a_part_found_in_part_is_sought_again_once_its_pivot_is_right():
+    # the lid found with its hinge half only (its far half left over under a slid pivot): its right turn
+    # explains the far half too, a part's worth of points; found whole, it regains nothing
+    from iaao_twin.moving_parts import MovingPart
+    from iaao_twin.reconstruct import _regained
+
+    P, Pn, Q, Qn, hinge = _scene((0.0, -0.1, 0.0), (1.2, 0.1, 0.03))
+    T = rotation_about(AXIS, hinge, ANGLE)
+    pool_s, pool_e = np.ones(len(P), bool), np.arange(len(Q)) >= 12000
+    half = np.flatnonzero(P[:, 0] > 0.6)
+    args = (P, Pn, pool_s, Q, Qn, pool_e, 2.0 * VOXEL, 3000)
+    assert _regained([MovingPart(T, half, np.zeros(0, int), len(half))], [np.eye(4), T], [1], *args) == [1]
+    whole = np.arange(len(P))
+    assert _regained([MovingPart(T, whole, np.zeros(0, int), len(P))], [np.eye(4), T], [1], *args) == []
+    assert _regained([MovingPart(T, half, np.zeros(0, int), len(half))], [np.eye(4), T], [], *args) == []
