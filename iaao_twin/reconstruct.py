@@ -208,6 +208,9 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             again = _explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, ex.hidden, voxel, min_points,
                              cfg, hyps=[motions[k] for k in regained] + list(hyps))
             if len(again.parts) >= len(found) or again.unexplained > ex.unexplained + 0.01:
+                first_notes.append(f"moving parts sought again with the turns of {len(regained)} part(s) whose "
+                                   f"pivot this scan moved offered first: {len(again.parts)} part(s), not fewer "
+                                   f"than {len(found)} or explaining less; the first search kept")
                 again = None
         if again is None:
             notes += first_notes
@@ -321,8 +324,8 @@ class Explanation:
     unexplained: float
     travel: float
     hidden: bool = False  # the parts were sought among the hidden points of both states too
-    # what the search was given, to run it again (_research): (moved_s, moved_e, pool_s, pool_e) and the
-    # feature hypotheses
+    # what the search was given, for the part_motion stage to run it again: (moved_s, moved_e, pool_s,
+    # pool_e) and the feature hypotheses
     search: tuple = ()
 
 
