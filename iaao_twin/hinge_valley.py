@@ -11,7 +11,8 @@ The line is the weakest direction of the point-to-plane fit's curvature in the p
 eigenvector of the 2 x 2 Gauss-Newton matrix of the pivot's two coordinates across the axis). When it is
 `weak_ratio` or more times weaker than the other, ICP is started from pivots shifted along it (`steps`
 voxels either way, angle and axis kept), and the best landing replaces the motion when it puts
-`min_gain` more of the part's points on the other state's surface (Tukey-weighted share).
+`min_gain` more of the part's points on the other state's surface (Tukey-weighted share). Landings
+turned more than `max_turn_change_deg` from the motion scanned are other motions and are not taken.
 """
 
 from __future__ import annotations
@@ -74,6 +75,9 @@ def scan_hinge(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
     def score(M, X=Ps, Xn=Pns) -> float:
         return part_motion.surface_share(M, X, Xn, tree, Qn, tau)
 
+    def turned_alike(M) -> bool:  # M turns the part as T does, within max_turn_change_deg
+        return rotation_angle_deg(T[:3, :3].T @ M[:3, :3]) <= cfg.max_turn_change_deg
+
     M0 = turn(np.zeros(2))
     p = transform_points(M0, Ps)
     c = correspondences(p, Pns @ M0[:3, :3].T, tree, Q, Qn, voxel, 0.3, 4)
@@ -95,13 +99,13 @@ def scan_hinge(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
             for k in (2.0, 1.0):
                 M = icp(Ps, Pns, Q, Qn, M, max_dist=k * voxel, iters=cfg.iters, tree=tree)
             f = score(M)
-            if f > best_f and rotation_angle_deg(T[:3, :3].T @ M[:3, :3]) <= cfg.max_turn_change_deg:
+            if f > best_f and turned_alike(M):
                 best_f, best_T = f, M
     if best_T is None:
         return None
     best_T = part_motion.refine_motion(P, Pn, Q, Qn, best_T, voxel)
     f_before, f_after = score(T, P, Pn), score(best_T, P, Pn)
-    if f_after < f_before + cfg.min_gain or rotation_angle_deg(T[:3, :3].T @ best_T[:3, :3]) > cfg.max_turn_change_deg:
+    if f_after < f_before + cfg.min_gain or not turned_alike(best_T):
         return None
     shift = joint_fit.fit_joint(best_T, P)
     moved = 0.0 if shift is None else float(np.linalg.norm(np.cross(shift.origin - o0, d)))
