@@ -67,6 +67,7 @@ class PartMeshConfig:
     vacated_fraction: float = 0.5  # with state_images: a moving part's smaller piece is kept when this
     # fraction of its triangles' corners were vacated (see fuse_part_meshes, _vacated)
     vacated_margin_voxels: float = 2.0  # depth tolerance of that test
+    isolated_voxels: float = 30.0  # a moving part's smaller piece this far from all its other pieces is dropped
     max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
 
 
@@ -240,6 +241,8 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
         flags = vacated(np.asarray(mesh.vertices)[used])[inv.reshape(tri.shape)].mean(1)
         frac = np.bincount(cluster[small[cluster]], flags, minlength=len(n_tri)) / np.maximum(n_tri, 1)
         keep &= main | (frac >= cfg.vacated_fraction)
+        keep &= ~_isolated(np.asarray(mesh.vertices), np.asarray(mesh.triangles), cluster, keep, keep & ~main,
+                           cfg.isolated_voxels * voxel_size)
     else:
         keep &= main
     if not keep.any():
@@ -254,6 +257,38 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
     tm.update_faces(tm.nondegenerate_faces())
     tm.remove_unreferenced_vertices()
     return tm if len(tm.faces) else None
+
+
+def _isolated(V: np.ndarray, F: np.ndarray, piece: np.ndarray, kept: np.ndarray, small: np.ndarray,
+              radius: float, per_piece: int = 200) -> np.ndarray:
+    """(k,) bool: the pieces flagged in `small` (k,) with no vertex of another kept piece within radius of
+    theirs. V (n, 3) vertices, F (m, 3) triangles, piece (m,) piece per triangle, kept (k,) bool.
+
+    A rigid part's surface is one body: a small piece far from all the rest was not seen with it (41083's
+    noisy drawer kept a piece of 27 triangles 1.1 units from the drawer, 96 % of its CD-m; 12428's slider
+    one 0.45 units off), while a surface seen in fragments (a wire rack, a door seen in pieces) has its
+    pieces near each other. Each piece is taken as at most per_piece of its vertices (evenly picked)."""
+    from scipy.spatial import cKDTree
+
+    vpiece = np.full(len(V), -1)
+    vpiece[F.ravel()] = np.repeat(piece, 3)
+    pts, owner = [], []
+    for p in np.flatnonzero(kept):
+        idx = np.flatnonzero(vpiece == p)
+        idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), per_piece)).astype(int)]
+        pts.append(V[idx])
+        owner.append(np.full(len(idx), p))
+    X, own = np.concatenate(pts), np.concatenate(owner)
+    out = np.zeros(len(kept), bool)
+    if len(np.unique(own)) < 2:
+        return out
+    tree = cKDTree(X)
+    k = min(per_piece + 1, len(X))  # a piece has at most per_piece points: one neighbour here is another's
+    for p in np.flatnonzero(small):
+        d, j = tree.query(X[own == p], k=k, distance_upper_bound=radius)
+        near = np.isfinite(d) & (own[np.minimum(j, len(X) - 1)] != p)
+        out[p] = not near.any()
+    return out
 
 
 def connected_pieces(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -192,6 +192,45 @@ def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
     assert _covered(with_test, _face_samples(two_boxes()[1][0], (0, -1, 0)), 1.5 * VOXEL) > 0.9
 
 
+
+def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
+    """Of two small pieces that ride with the blue box and pass the vacated test, the one 3 cm off its side
+    is kept and the one 37 cm away (over isolated_voxels from every other piece of the part) is dropped:
+    a rigid part is one body, and such a stray piece is static surface or noise labelled with it."""
+    from iaao_twin.gaussians import StateImages
+
+    M = np.eye(4)
+    M[:3, 3] = (0.0, 0.35, 0.0)
+
+    def scene(motion):
+        out = two_boxes(motion)
+        for centre in ((0.43, 0.05, 0.3), (0.25, -0.55, 0.025)):
+            rider = trimesh.creation.box((0.05, 0.05, 0.05))
+            rider.apply_translation(centre)
+            if motion is not None:
+                rider.apply_transform(motion)
+            out.append((rider, (40, 60, 200)))
+        return out
+
+    poses = ring_poses(8)
+    start = [render(scene(None), T) for T in poses]
+    end = [render(scene(M), T) for T in poses]
+    cap = load_capture(write_capture(tmp_path, start, end))
+    part_of = np.array([0, 1, 1, 1, -1])
+    labels = {"start": [part_of[v.ids] for v in start], "end": [part_of[v.ids] for v in end]}
+    T_se = {0: np.eye(4), 1: np.linalg.inv(M)}
+    images = {name: StateImages(depth_m=np.stack([v.depth_m for v in views]),
+                                mask=np.stack([v.ids >= 0 for v in views]), rgb=np.stack([v.rgb for v in views]),
+                                K_cv=cap.end.K_cv, T_world_cam_gl=np.stack([v.T_world_cam_gl for v in views]))
+              for name, views in (("start", start), ("end", end))}
+    near, far = scene(None)[2][0], scene(None)[3][0]
+    kept = fuse_part_meshes(cap, labels, T_se, VOXEL, state_images=images)[1]
+    assert (_dist_to(near, kept.vertices) < 1.5 * VOXEL).sum() > 20
+    assert not (_dist_to(far, kept.vertices) < 1.5 * VOXEL).any()
+    every = fuse_part_meshes(cap, labels, T_se, VOXEL, PartMeshConfig(isolated_voxels=np.inf), state_images=images)[1]
+    assert (_dist_to(far, every.vertices) < 1.5 * VOXEL).sum() > 20  # the vacated test alone keeps it
+
+
 def test_connected_pieces_are_open3ds_edge_connected_pieces():
     import open3d as o3d
 
