@@ -17,7 +17,8 @@ the part's motion took them to (`_vacated`): most of its small pieces were stati
 (patches of a cabinet's bottom panel that a door's turn about a vertical axis maps onto itself, panels
 inside a body seen past an open door), which the end state sees where it was or not at all, or surface
 only end views carried back on a wrong end label, but some were the part's own (an oven door's window,
-recessed from its frame). Measured on the 17 PartNet-Mobility captures:
+recessed from its frame). Of those, one farther than `isolated_voxels` from every other piece of its part
+is dropped all the same (`_isolated`). Measured on the 17 PartNet-Mobility captures:
 keeping the base's pieces took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping
 every piece of the moving parts too made CD-m 5.9 (40147's door 0.11 -> 39); keeping the vacated ones
 took CD-m 3.48 -> 2.35 (101773's door 3.14 -> 0.35, 12085's drawer 35.2 -> 22.4). Fusing all 64 views
