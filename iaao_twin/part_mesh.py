@@ -68,7 +68,7 @@ class PartMeshConfig:
     vacated_fraction: float = 0.5  # with state_images: a moving part's smaller piece is kept when this
     # fraction of its triangles' corners were vacated (see fuse_part_meshes, _vacated)
     vacated_margin_voxels: float = 2.0  # depth tolerance of that test
-    isolated_voxels: float = 30.0  # a moving part's smaller piece this far from all its other pieces is dropped
+    isolated_voxels: float = 50.0  # a moving part's smaller piece this far from all its other pieces is dropped
     max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
 
 

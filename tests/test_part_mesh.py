@@ -195,8 +195,8 @@ def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
 
 def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
     """Of two small pieces that ride with the blue box and pass the vacated test, the one 3 cm off its side
-    is kept and the one 37 cm away (over isolated_voxels from every other piece of the part) is dropped:
-    a rigid part is one body, and such a stray piece is static surface or noise labelled with it."""
+    is kept and the one 37 cm away (over isolated_voxels, 30 here, from every other piece of the part) is
+    dropped: a rigid part is one body, and such a stray piece is static surface or noise labelled with it."""
     from iaao_twin.gaussians import StateImages
 
     M = np.eye(4)
@@ -224,11 +224,13 @@ def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
                                 K_cv=cap.end.K_cv, T_world_cam_gl=np.stack([v.T_world_cam_gl for v in views]))
               for name, views in (("start", start), ("end", end))}
     near, far = scene(None)[2][0], scene(None)[3][0]
-    kept = fuse_part_meshes(cap, labels, T_se, VOXEL, state_images=images)[1]
+    kept = fuse_part_meshes(cap, labels, T_se, VOXEL, PartMeshConfig(isolated_voxels=30), state_images=images)[1]
     assert (_dist_to(near, kept.vertices) < 1.5 * VOXEL).sum() > 20
     assert not (_dist_to(far, kept.vertices) < 1.5 * VOXEL).any()
     every = fuse_part_meshes(cap, labels, T_se, VOXEL, PartMeshConfig(isolated_voxels=np.inf), state_images=images)[1]
     assert (_dist_to(far, every.vertices) < 1.5 * VOXEL).sum() > 20  # the vacated test alone keeps it
+    default = fuse_part_meshes(cap, labels, T_se, VOXEL, state_images=images)[1]  # 50 voxels: 37 is near enough
+    assert (_dist_to(far, default.vertices) < 1.5 * VOXEL).sum() > 20
 
 
 def test_connected_pieces_are_open3ds_edge_connected_pieces():
