@@ -144,13 +144,27 @@ def test_base_keeps_its_small_pieces_and_a_moving_part_drops_them(tmp_path):
     assert not (_dist_to(chips[0][0], strict[0].vertices) < 1.5 * VOXEL).any()
 
 
+def _two_states(tmp_path, scene, motion):
+    """Render scene(None) and scene(motion) from 8 ring views: (capture, start views, end views,
+    {"start", "end"}: gaussians.StateImages)."""
+    from iaao_twin.gaussians import StateImages
+
+    poses = ring_poses(8)
+    start = [render(scene(None), T) for T in poses]
+    end = [render(scene(motion), T) for T in poses]
+    cap = load_capture(write_capture(tmp_path, start, end))
+    images = {name: StateImages(depth_m=np.stack([v.depth_m for v in views]),
+                                mask=np.stack([v.ids >= 0 for v in views]), rgb=np.stack([v.rgb for v in views]),
+                                K_cv=cap.end.K_cv, T_world_cam_gl=np.stack([v.T_world_cam_gl for v in views]))
+              for name, views in (("start", start), ("end", end))}
+    return cap, start, end, images
+
+
 def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
     """A moving part's small piece is kept when the start state saw it, the end state saw its place empty
     and not its place moved with the part (a door's window, recessed from its frame); static surface
     labelled with the part (seen where it was in the end state) and a piece only end views carried back
     (a label error at the end) are dropped."""
-    from iaao_twin.gaussians import StateImages
-
     M = np.eye(4)
     M[:3, 3] = (0.0, 0.35, 0.0)  # the blue box and its chip slide 35 cm along y in the end state
 
@@ -169,19 +183,12 @@ def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
             out.append((ghost, (90, 90, 90)))
         return out
 
-    poses = ring_poses(8)
-    start = [render(scene(None), T) for T in poses]
-    end = [render(scene(M), T) for T in poses]
-    cap = load_capture(write_capture(tmp_path, start, end))
+    cap, start, end, images = _two_states(tmp_path, scene, M)
     part_of = np.array([0, 1, 1, 1, 1, -1])  # scene mesh index -> part (-1: background, index -1)
     labels = {"start": [part_of[v.ids] for v in start], "end": [part_of[v.ids] for v in end]}
     T_se = {0: np.eye(4), 1: np.linalg.inv(M)}
     ghost = scene(M)[4][0].copy()
     ghost.apply_transform(T_se[1])  # where the end views of part 1 carry it back
-    images = {name: StateImages(depth_m=np.stack([v.depth_m for v in views]),
-                                mask=np.stack([v.ids >= 0 for v in views]), rgb=np.stack([v.rgb for v in views]),
-                                K_cv=cap.end.K_cv, T_world_cam_gl=np.stack([v.T_world_cam_gl for v in views]))
-              for name, views in (("start", start), ("end", end))}
     rider, still = scene(None)[2][0], scene(None)[3][0]
     with_test = fuse_part_meshes(cap, labels, T_se, VOXEL, state_images=images)[1]
     without = fuse_part_meshes(cap, labels, T_se, VOXEL)[1]
@@ -197,8 +204,6 @@ def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
     """Of two small pieces that ride with the blue box and pass the vacated test, the one 3 cm off its side
     is kept and the one 37 cm away (over isolated_voxels, 30 here, from every other piece of the part) is
     dropped: a rigid part is one body, and such a stray piece is static surface or noise labelled with it."""
-    from iaao_twin.gaussians import StateImages
-
     M = np.eye(4)
     M[:3, 3] = (0.0, 0.35, 0.0)
 
@@ -212,17 +217,10 @@ def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
             out.append((rider, (40, 60, 200)))
         return out
 
-    poses = ring_poses(8)
-    start = [render(scene(None), T) for T in poses]
-    end = [render(scene(M), T) for T in poses]
-    cap = load_capture(write_capture(tmp_path, start, end))
+    cap, start, end, images = _two_states(tmp_path, scene, M)
     part_of = np.array([0, 1, 1, 1, -1])
     labels = {"start": [part_of[v.ids] for v in start], "end": [part_of[v.ids] for v in end]}
     T_se = {0: np.eye(4), 1: np.linalg.inv(M)}
-    images = {name: StateImages(depth_m=np.stack([v.depth_m for v in views]),
-                                mask=np.stack([v.ids >= 0 for v in views]), rgb=np.stack([v.rgb for v in views]),
-                                K_cv=cap.end.K_cv, T_world_cam_gl=np.stack([v.T_world_cam_gl for v in views]))
-              for name, views in (("start", start), ("end", end))}
     near, far = scene(None)[2][0], scene(None)[3][0]
     kept = fuse_part_meshes(cap, labels, T_se, VOXEL, PartMeshConfig(isolated_voxels=30), state_images=images)[1]
     assert (_dist_to(near, kept.vertices) < 1.5 * VOXEL).sum() > 20
