@@ -199,7 +199,6 @@ def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
     assert _covered(with_test, _face_samples(two_boxes()[1][0], (0, -1, 0)), 1.5 * VOXEL) > 0.9
 
 
-
 def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
     """Of two small pieces that ride with the blue box and pass the vacated test, the one 3 cm off its side
     is kept and the one 37 cm away (over isolated_voxels, 30 here, from every other piece of the part) is
