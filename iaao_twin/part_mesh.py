@@ -18,7 +18,8 @@ the part's motion took them to (`_vacated`): most of its small pieces were stati
 inside a body seen past an open door), which the end state sees where it was or not at all, or surface
 only end views carried back on a wrong end label, but some were the part's own (an oven door's window,
 recessed from its frame). Of those, one farther than `isolated_voxels` from every other piece of its part
-is dropped all the same (`_isolated`). Measured on the 17 PartNet-Mobility captures:
+is dropped all the same (`_isolated`). A piece of `keep_fraction` or more other than the part's largest is
+dropped when the views of either state saw its place as the base's (`_claimed`). Measured on the 17 PartNet-Mobility captures:
 keeping the base's pieces took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping
 every piece of the moving parts too made CD-m 5.9 (40147's door 0.11 -> 39); keeping the vacated ones
 took CD-m 3.48 -> 2.35 (101773's door 3.14 -> 0.35, 12085's drawer 35.2 -> 22.4). Fusing all 64 views
@@ -69,6 +70,8 @@ class PartMeshConfig:
     # fraction of its triangles' corners were vacated (see fuse_part_meshes, _vacated)
     vacated_margin_voxels: float = 2.0  # depth tolerance of that test
     isolated_voxels: float = 50.0  # a moving part's smaller piece this far from all its other pieces is dropped
+    claimed_fraction: float = 0.5  # with state_images: a moving part's piece of keep_fraction or more, other
+    # than its largest, is dropped when this fraction of its vertices were seen as the base's (see _claimed)
     max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
 
 
@@ -93,7 +96,9 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
         is seen where it was, or not at all (inside a body behind a closed door); pieces that only end
         views carried back rest on the end state's labels alone (the demo cabinet's open door, labelled
         drawer in a few end views, became a piece inside the body). Without state_images such pieces are
-        dropped.
+        dropped. With them, a larger piece other than the part's largest is dropped when either state's
+        views saw its place, where the part had it in that state, as the base's more than as the part's
+        (`_claimed`: a body's panel along a drawer's slide, labelled with the drawer in one state).
     Returns {part: trimesh.Trimesh} in the start-state world frame, vertex colours set; parts that produce
     no surface are left out.
     """
@@ -118,12 +123,13 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
     meshes = {}
     for k in sorted(volumes):
         keep = cfg.base_keep_fraction if k == 0 else cfg.keep_fraction
-        vacated = None
+        vacated = claimed = None
         if state_images is not None and k != 0 and 0 in T_start_from_end and k in T_start_from_end:
             T_base, T_part = (np.linalg.inv(np.asarray(T_start_from_end[i], float)) for i in (0, k))
-            vacated = lambda x: _vacated(x, state_images, T_base, T_part,  # noqa: E731
-                                         cfg.vacated_margin_voxels * voxel_size)
-        m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size, keep, vacated)
+            margin = cfg.vacated_margin_voxels * voxel_size
+            vacated = lambda x: _vacated(x, state_images, T_base, T_part, margin)  # noqa: E731
+            claimed = lambda x: _claimed(x, state_images, pixel_labels, k, T_part, margin)  # noqa: E731
+        m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size, keep, vacated, claimed)
         if m is not None:
             meshes[k] = m
     if timings is not None:
@@ -219,11 +225,15 @@ def _vacated(points: np.ndarray, images: dict, T_base: np.ndarray, T_part: np.nd
     return seen & (free > occ) & ~(free_moved > occ_moved)
 
 
-def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, vacated=None):
+def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, vacated=None, claimed=None):
     """open3d TriangleMesh (from a TSDF of voxel_size metres) -> cleaned trimesh.Trimesh (vertex colours
     uint8), or None when empty. Connected pieces under keep_fraction of the largest's triangles are
     dropped, except with vacated ((n, 3) points -> (n,) bool, see _vacated) those of which
-    vacated_fraction or more of the triangles' corners are vacated."""
+    vacated_fraction or more of the triangles' corners are vacated. With claimed ((n, 3) points -> (n,)
+    bool, see _claimed), a piece of keep_fraction or more other than the largest is dropped when
+    claimed_fraction or more of its vertices (at most 200 of them, evenly picked) are claimed. Small
+    pieces have the vacated test instead: thin surface (12085's wire racks) is often labelled with the
+    base, and half of 12085's vacated pieces would be claimed."""
     import trimesh
 
     mesh.remove_degenerate_triangles()
@@ -246,6 +256,11 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
                            cfg.isolated_voxels * voxel_size)
     else:
         keep &= main
+    if claimed is not None:
+        V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+        others = np.flatnonzero(keep & main & (np.arange(len(n_tri)) != np.argmax(n_tri)))
+        for p, idx in _piece_vertices(len(V), F, cluster, others).items():
+            keep[p] = claimed(V[idx]).mean() < cfg.claimed_fraction
     if not keep.any():
         return None
     mesh.remove_triangles_by_mask(~keep[cluster])
@@ -260,6 +275,48 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
     return tm if len(tm.faces) else None
 
 
+def _claimed(points: np.ndarray, images: dict, labels: dict, part: int, T_part: np.ndarray,
+             margin: float) -> np.ndarray:
+    """(n,) bool: start-world points of a part that more views of a state saw as base surface (label 0)
+    than as the part's own, in the start state where they are or in the end state where the part took
+    them (T_part (4, 4), end from start). A plane along a slide maps onto itself, so a body's side panel
+    beyond a drawer's back, labelled with the drawer in one state (by noise), became a large piece of its
+    mesh, while the other state's views saw the panel there as the base's (40147's and 41083's noisy
+    drawers: 5,221 and 4,788 triangles, 0.17 units from the drawer; 14 base views to 0.1 own). A piece of
+    the part's own is seen as its own, or not at all. points : (n, 3); images : {"start", "end"}:
+    gaussians.StateImages; labels : {"start", "end"}: per view (H, W) int part per pixel, -1 none."""
+    from .joints import transform_points
+    from .moving_parts import pixels
+
+    out = np.zeros(len(points), bool)
+    for name, P in (("start", points), ("end", transform_points(T_part, points))):
+        obs, views = images[name], labels.get(name)
+        if views is None:
+            continue
+        own, base = np.zeros(len(P), int), np.zeros(len(P), int)
+        for v, lab in enumerate(views):
+            if lab is None:
+                continue
+            r, c, z, ok = pixels(P, obs, v)
+            seen = ok & (np.abs(obs.depth_m[v, r, c] - z) <= margin) & (obs.depth_m[v, r, c] > 0)
+            own += seen & (lab[r, c] == part)
+            base += seen & (lab[r, c] == 0)
+        out |= base > own
+    return out
+
+
+def _piece_vertices(n_vertices: int, F: np.ndarray, piece: np.ndarray, pieces, per_piece: int = 200) -> dict:
+    """{p: indices of at most per_piece of piece p's vertices, evenly picked} for p in pieces; F (m, 3)
+    triangles, piece (m,) piece per triangle (a vertex two pieces share goes to the later one)."""
+    vpiece = np.full(n_vertices, -1)
+    vpiece[F.ravel()] = np.repeat(piece, 3)
+    out = {}
+    for p in pieces:
+        idx = np.flatnonzero(vpiece == p)
+        out[p] = idx[np.linspace(0, len(idx) - 1, min(len(idx), per_piece)).astype(int)]
+    return out
+
+
 def _isolated(V: np.ndarray, F: np.ndarray, piece: np.ndarray, kept: np.ndarray, small: np.ndarray,
               radius: float, per_piece: int = 200) -> np.ndarray:
     """(k,) bool: the pieces flagged in `small` (k,) with no vertex of another kept piece within radius of
@@ -271,12 +328,8 @@ def _isolated(V: np.ndarray, F: np.ndarray, piece: np.ndarray, kept: np.ndarray,
     pieces near each other. Each piece is taken as at most per_piece of its vertices (evenly picked)."""
     from scipy.spatial import cKDTree
 
-    vpiece = np.full(len(V), -1)
-    vpiece[F.ravel()] = np.repeat(piece, 3)
     pts, owner = [], []
-    for p in np.flatnonzero(kept):
-        idx = np.flatnonzero(vpiece == p)
-        idx = idx[np.linspace(0, len(idx) - 1, min(len(idx), per_piece)).astype(int)]
+    for p, idx in _piece_vertices(len(V), F, piece, np.flatnonzero(kept), per_piece).items():
         pts.append(V[idx])
         owner.append(np.full(len(idx), p))
     X, own = np.concatenate(pts), np.concatenate(owner)

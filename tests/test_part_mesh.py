@@ -230,6 +230,38 @@ def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
     assert (_dist_to(far, default.vertices) < 1.5 * VOXEL).sum() > 20
 
 
+@pytest.mark.parametrize("wrong_state", ["end", "start"])
+def test_a_large_piece_the_other_state_saw_as_the_base_is_dropped(tmp_path, wrong_state):
+    """A static panel along the blue box's slide, labelled with the box in one state, maps onto itself
+    under the slide: a large piece of the box's mesh that the vacated test does not judge. The other
+    state's views saw its place as the base's (where the box had it there): dropped. Kept without
+    state_images, or with the rule off."""
+    M = np.eye(4)
+    M[:3, 3] = (0.0, 0.35, 0.0)
+    panel = trimesh.creation.box((0.02, 1.2, 0.3))  # static, 24 cm beyond the red box's far side
+    panel.apply_translation((-0.55, 0.0, 0.15))
+
+    def scene(motion):
+        return two_boxes(motion) + [(panel, (90, 90, 90))]
+
+    cap, start, end, images = _two_states(tmp_path, scene, M)
+    good, wrong = np.array([0, 1, 0, -1]), np.array([0, 1, 1, -1])  # scene mesh index -> part
+    views = {"start": start, "end": end}
+    labels = {name: [(wrong if name == wrong_state else good)[v.ids] for v in vs] for name, vs in views.items()}
+    T_se = {0: np.eye(4), 1: np.linalg.inv(M)}
+    placed = panel.copy()
+    if wrong_state == "end":
+        placed.apply_transform(T_se[1])  # where the end views of part 1 carry it back
+    near = lambda m: (_dist_to(placed, m.vertices) < 1.5 * VOXEL).sum()  # noqa: E731
+    blue = two_boxes()[1][0]
+    kept = fuse_part_meshes(cap, labels, T_se, VOXEL, state_images=images)[1]
+    assert near(kept) == 0
+    assert _covered(kept, _face_samples(blue, (0, -1, 0)), 1.5 * VOXEL) > 0.9
+    assert near(fuse_part_meshes(cap, labels, T_se, VOXEL)[1]) > 200
+    off = PartMeshConfig(claimed_fraction=np.inf)
+    assert near(fuse_part_meshes(cap, labels, T_se, VOXEL, off, state_images=images)[1]) > 200
+
+
 def test_connected_pieces_are_open3ds_edge_connected_pieces():
     import open3d as o3d
 
