@@ -30,7 +30,9 @@ from .joints import joint_transform, rotation_angle_deg, transform_points
 
 @dataclass
 class HingeValleyConfig:
-    weak_ratio: float = 20.0  # scan when the pivot's weak direction is this many times weaker than the other
+    # scan when the pivot's weak direction is this many times weaker than the other (20 until the twenty-third
+    # session: 45940's noisy door, ratio 10, kept its pivot 0.028 units off after its labels)
+    weak_ratio: float = 5.0
     steps: tuple[float, ...] = (3.0, 6.0, 9.0, 12.0)  # voxels along it, either way
     min_gain: float = 0.01  # a landing must put this much more of the points on the surface to replace
     max_points: int = 2000  # the scan's sample

@@ -377,7 +377,7 @@ def _found_motions(found: list[moving_parts.MovingPart], S, Q, Qn, tree_q: cKDTr
     off, 0.805 -> 0.834 on its inliers, but 0.772 against 0.743 for the true turn on those labels)."""
     # out to 18 voxels 103100's noisy lid (46 voxels off) stayed put; starts 3 voxels apart keep one within
     # ICP's reach of the valley's floor
-    scan = hinge_valley.HingeValleyConfig(weak_ratio=5.0, steps=tuple(3.0 * i for i in range(1, 21)))
+    scan = hinge_valley.HingeValleyConfig(steps=tuple(3.0 * i for i in range(1, 21)))
     motions, rescanned = [np.eye(4)], []
     for k, p in enumerate(found, start=1):
         P_k, N_k = S.points[p.idx_start], S.normals[p.idx_start]

@@ -67,6 +67,18 @@ def test_a_right_hinge_is_left_alone():
         assert scan_hinge(rotation_about(AXIS, hinge, ANGLE), P, Pn, Q, Qn, VOXEL) is None
 
 
+def test_a_shorter_lids_pivot_is_scanned_under_the_default_gate():
+    # a 0.4-unit lid: its pivot's weak direction is between 5 and 20 times weaker than the other (45940's
+    # noisy door measured 10); ICP leaves it 6.5 voxels off, the default gate (5) scans it, 20 did not
+    P, Pn, Q, Qn, hinge = _scene((0.0, -0.1, 0.0), (0.4, 0.1, 0.03))
+    stuck = part_motion.refine_motion(P, Pn, Q, Qn, _slid(hinge, 8), VOXEL)
+    assert _off_axis(stuck, P, hinge) > 4 * VOXEL
+    found = scan_hinge(stuck, P, Pn, Q, Qn, VOXEL)
+    assert found is not None and _off_axis(found.T, P, hinge) < 0.2 * VOXEL
+    assert scan_hinge(stuck, P, Pn, Q, Qn, VOXEL, HingeValleyConfig(weak_ratio=20.0)) is None
+    assert scan_hinge(rotation_about(AXIS, hinge, ANGLE), P, Pn, Q, Qn, VOXEL) is None
+
+
 def test_a_landing_turned_another_way_is_not_a_pivot_moved():
     # the end shows the lid turned 78 degrees, the motion scanned turns it 69 about a pivot slid along the
     # weak line: landings from starts along that line swing onto it (asym_desk's noisy door landed 40
