@@ -11,8 +11,9 @@ The line is the weakest direction of the point-to-plane fit's curvature in the p
 eigenvector of the 2 x 2 Gauss-Newton matrix of the pivot's two coordinates across the axis). When it is
 `weak_ratio` or more times weaker than the other, ICP is started from pivots shifted along it (`steps`
 voxels either way, angle and axis kept), and the best landing replaces the motion when it puts
-`min_gain` more of the part's points on the other state's surface (Tukey-weighted share). Landings
-turned more than `max_turn_change_deg` from the motion scanned are other motions and are not taken.
+`min_gain` more of the part's points on the other state's surface (Tukey-weighted share), and at least
+`min_share` of them. Landings turned more than `max_turn_change_deg` from the motion scanned are other
+motions and are not taken.
 """
 
 from __future__ import annotations
@@ -41,6 +42,11 @@ class HingeValleyConfig:
     # along the line ICP can swing a door onto other surface (asym_desk with depth noise: its 50-degree
     # door landed at 90 degrees, 0.231 units off, on the desk's side, share 0.770 -> 0.811)
     max_turn_change_deg: float = 5.0
+    # a landing must put at least this share of the part's points on the other state's surface: a door whose
+    # states share little surface gives the scan nothing to go on (the built-in oven's, misaligned: 0.038 ->
+    # 0.049, and its axis 0.18 -> 2.12 degrees off); every landing kept on the real and built-in benches had
+    # 0.77 or more
+    min_share: float = 0.5
 
 
 @dataclass
@@ -107,7 +113,7 @@ def scan_hinge(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
         return None
     best_T = part_motion.refine_motion(P, Pn, Q, Qn, best_T, voxel)
     f_before, f_after = score(T, P, Pn), score(best_T, P, Pn)
-    if f_after < f_before + cfg.min_gain or not turned_alike(best_T):
+    if f_after < max(f_before + cfg.min_gain, cfg.min_share) or not turned_alike(best_T):
         return None
     shift = joint_fit.fit_joint(best_T, P)
     moved = 0.0 if shift is None else float(np.linalg.norm(np.cross(shift.origin - o0, d)))

@@ -79,6 +79,19 @@ def test_a_shorter_lids_pivot_is_scanned_under_the_default_gate():
     assert scan_hinge(rotation_about(AXIS, hinge, ANGLE), P, Pn, Q, Qn, VOXEL) is None
 
 
+def test_a_part_mostly_unseen_in_the_other_state_is_not_scanned():
+    # the lid with an inside block that no end view sees (an oven door's inside faces into the body once
+    # it turns): under a fifth of its points can land on the end surface at any pivot, too little to go
+    # on; the landing is refused (min_share 0.5), though here it would be right
+    P, Pn, Q, Qn, hinge = _scene((0.0, -0.1, 0.0), (0.4, 0.1, 0.03))
+    H, Hn = _samples(box_between((0.05, -0.09, 0.031), (0.35, 0.09, 0.06)), 40000, 7)
+    P, Pn = np.concatenate([P, H]), np.concatenate([Pn, Hn])
+    stuck = part_motion.refine_motion(P, Pn, Q, Qn, _slid(hinge, 8), VOXEL)
+    assert scan_hinge(stuck, P, Pn, Q, Qn, VOXEL) is None
+    found = scan_hinge(stuck, P, Pn, Q, Qn, VOXEL, HingeValleyConfig(min_share=0.0))
+    assert found is not None and found.score_after < 0.5
+
+
 def test_a_landing_turned_another_way_is_not_a_pivot_moved():
     # the end shows the lid turned 78 degrees, the motion scanned turns it 69 about a pivot slid along the
     # weak line: landings from starts along that line swing onto it (asym_desk's noisy door landed 40
