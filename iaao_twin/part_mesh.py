@@ -19,12 +19,12 @@ inside a body seen past an open door), which the end state sees where it was or 
 only end views carried back on a wrong end label, but some were the part's own (an oven door's window,
 recessed from its frame). Of those, one farther than `isolated_voxels` from every other piece of its part
 is dropped all the same (`_isolated`). A piece of `keep_fraction` or more other than the part's largest is
-dropped when the views of either state saw its place as the base's (`_claimed`). Measured on the 17 PartNet-Mobility captures:
-keeping the base's pieces took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping
-every piece of the moving parts too made CD-m 5.9 (40147's door 0.11 -> 39); keeping the vacated ones
-took CD-m 3.48 -> 2.35 (101773's door 3.14 -> 0.35, 12085's drawer 35.2 -> 22.4). Fusing all 64 views
-instead of 32 helped CD-m (2.94) but moved 45940's door 3 mm up, and its hulls jammed on the open drawer
-above it (verify's sweep failed): not done.
+dropped when the views of either state saw its place as the base's (`_claimed`). Measured on the 17
+PartNet-Mobility captures: keeping the base's pieces took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14,
+CD-m unchanged; keeping every piece of the moving parts too made CD-m 5.9 (40147's door 0.11 -> 39);
+keeping the vacated ones took CD-m 3.48 -> 2.35 (101773's door 3.14 -> 0.35, 12085's drawer 35.2 ->
+22.4). Fusing all 64 views instead of 32 helped CD-m (2.94) but moved 45940's door 3 mm up, and its hulls
+jammed on the open drawer above it (verify's sweep failed): not done.
 
 Speed: views are integrated on a strided grid of about `work_size` pixels and at most `max_views` views
 per state (evenly spaced) are used.
