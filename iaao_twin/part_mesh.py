@@ -68,7 +68,7 @@ class PartMeshConfig:
     min_triangles: int = 20  # ... and at least this many triangles
     vacated_fraction: float = 0.5  # with state_images: a moving part's smaller piece is kept when this
     # fraction of its triangles' corners were vacated (see fuse_part_meshes, _vacated)
-    vacated_margin_voxels: float = 2.0  # depth tolerance of that test
+    vacated_margin_voxels: float = 2.0  # depth tolerance of that test and of the claimed test below
     isolated_voxels: float = 50.0  # a moving part's smaller piece this far from all its other pieces is dropped
     claimed_fraction: float = 0.5  # with state_images: a moving part's piece of keep_fraction or more, other
     # than its largest, is dropped when this fraction of its vertices were seen as the base's (see _claimed)
@@ -298,7 +298,8 @@ def _claimed(points: np.ndarray, images: dict, labels: dict, part: int, T_part: 
             if lab is None:
                 continue
             r, c, z, ok = pixels(P, obs, v)
-            seen = ok & (np.abs(obs.depth_m[v, r, c] - z) <= margin) & (obs.depth_m[v, r, c] > 0)
+            d = obs.depth_m[v, r, c]
+            seen = ok & (d > 0) & (np.abs(d - z) <= margin)
             own += seen & (lab[r, c] == part)
             base += seen & (lab[r, c] == 0)
         out |= base > own
