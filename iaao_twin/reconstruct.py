@@ -355,18 +355,18 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     # the least-moving turns first: their explanations rule the others out soonest (179's chair: the
     # unturned base, then its 72-degree turn would have cost 100 s)
     for floor_lb, G, near in sorted(turns, key=lambda x: x[0]):
-        if done and done[simplest(done, tie)].travel <= floor_lb:
+        if done and done[simplest(done, tie, S.points, voxel)].travel <= floor_lb:
             continue
         Q, Qn, moved_s, moved_e, pools = _change(data, G, voxel, near_s=near)
         worked = False
         floors = [(_travel(G, S.points[~a], S.n), a, b, h) for a, b, h in pools]
         for floor, pool_s, pool_e, hidden in sorted(floors, key=lambda x: x[0]):
-            if done and done[simplest(done, tie)].travel <= floor:
+            if done and done[simplest(done, tie, S.points, voxel)].travel <= floor:
                 continue
             done.append(_explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, min_points, cfg))
             worked = True
         n_turns += worked
-    return done[simplest(done, tie)], n_turns
+    return done[simplest(done, tie, S.points, voxel)], n_turns
 
 
 def _found_motions(found: list[moving_parts.MovingPart], S, Q, Qn, tree_q: cKDTree | None, voxel: float,
@@ -622,11 +622,42 @@ def _pieces_turned_alike(parts: list[moving_parts.MovingPart], P: np.ndarray, vo
     return out
 
 
-def simplest(explanations: list[Explanation], tie: float = 0.01) -> int:
-    """Index of the explanation with the least travel among those within `tie` of the fewest unexplained."""
+def simplest(explanations: list[Explanation], tie: float = 0.01, points: np.ndarray | None = None,
+             voxel: float | None = None) -> int:
+    """Index of the explanation with the least travel among those within `tie` of the fewest unexplained.
+
+    With the start points (n, 3) and the voxel, an explanation under another global alignment whose parts
+    make the same motions in the world as a candidate's (`_same_parts`) is a candidate too: the same
+    account of the parts with a symmetric base turned otherwise, and only the travel can tell the turns
+    apart. Its unexplained share differs by bookkeeping alone, as each turn finds other points moved (179's
+    chair, capture seed 1: its seat turns 104.8 deg under all five turns of its five-legged base; the
+    unturned one left 0.120 of the moved points unexplained, the 72-degree one 0.100, and that one won
+    with half as much travel again, the seat 72 deg off)."""
     best = min(e.unexplained for e in explanations)
-    return min((k for k, e in enumerate(explanations) if e.unexplained <= best + tie),
-               key=lambda k: explanations[k].travel)
+    cand = [k for k, e in enumerate(explanations) if e.unexplained <= best + tie]
+    if points is not None and voxel is not None:
+        cand += [k for k, e in enumerate(explanations) if k not in cand
+                 and any(_same_parts(e, explanations[c], points, voxel) for c in cand)]
+    return min(cand, key=lambda k: explanations[k].travel)
+
+
+def _same_parts(a: Explanation, b: Explanation, points: np.ndarray, voxel: float, tol: float = 2.0,
+                per_part: int = 500) -> bool:
+    """Whether explanations a and b, under global alignments turned apart, have as many parts and each part
+    of a moves in the world as one of b's does (its start points (of the (n, 3) `points`) carried within
+    `tol` voxels of each other on average)."""
+    if len(a.parts) != len(b.parts) or (rotation_angle_deg(a.G[:3, :3].T @ b.G[:3, :3]) < 1.0
+                                        and np.linalg.norm(a.G[:3, 3] - b.G[:3, 3]) < tol * voxel):
+        return False
+    left = [np.linalg.inv(b.G) @ p.T for p in b.parts]
+    for p in a.parts:
+        X = points[p.idx_start[:: max(1, len(p.idx_start) // per_part)]]
+        W = np.linalg.inv(a.G) @ p.T
+        off = [np.mean(np.linalg.norm(transform_points(W, X) - transform_points(V, X), axis=1)) for V in left]
+        if not off or min(off) >= tol * voxel:
+            return False
+        del left[int(np.argmin(off))]
+    return True
 
 
 def _change(data: dict[str, StateData], G: np.ndarray, voxel: float, one_sided: float = 0.1,
