@@ -220,6 +220,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                          f"what {len(found)} did")
             ex, found = again, again.parts
             motions, rescanned = _found_motions(found, S, Q, Qn, tree_found, voxel, notes)
+        _join_turned_alike(found, motions, rescanned, S, tree_found, Qn, voxel, notes)
     with timer("part_labels"):
         # 2 voxels: 3 let the labels cross the 1.4 cm gap between the cabinet's door and drawer (measured:
         # cabinet CD-m 8.0 -> 3.0, 1.5 voxels cut surfaces apart and gave 10)
@@ -599,15 +600,21 @@ def explanation_cost(G: np.ndarray, parts: list[moving_parts.MovingPart], P: np.
     return unexplained, float(np.mean(np.linalg.norm(X - P, axis=1)))
 
 
-def _pieces_turned_alike(parts: list[moving_parts.MovingPart], P: np.ndarray, voxel: float,
-                         alike_deg: float = 0.5, turned_deg: float = 5.0, touch: float = 2.0) -> set[int]:
-    """Indices of the smaller part of every pair of parts that touch (start points within `touch` voxels)
-    and turn alike (their rotations within alike_deg, each turned more than turned_deg) yet move apart
-    (not one motion): one rigid body cut in pieces slid along itself. A long lid under a base alignment
-    slid along the base's length is explained in two such pieces (103100's stapler misaligned: 68.84 deg
-    both, 0.23 apart), and they explained more moved points than the lid as one body under the true
-    alignment; two parts of one object turning alike and sliding on each other are rare."""
-    out: set[int] = set()
+def _pieces_turned_alike(parts: list[moving_parts.MovingPart], P: np.ndarray, voxel: float) -> set[int]:
+    """Indices of the smaller part of every pair that _turned_alike_pairs finds."""
+    return {i if len(parts[i].idx_start) < len(parts[j].idx_start) else j
+            for i, j in _turned_alike_pairs(parts, P, voxel)}
+
+
+def _turned_alike_pairs(parts: list[moving_parts.MovingPart], P: np.ndarray, voxel: float,
+                        alike_deg: float = 0.5, turned_deg: float = 5.0, touch: float = 2.0) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, of parts that touch (start points P (n, 3) within `touch` voxels) and turn alike
+    (their rotations within alike_deg, each turned more than turned_deg) yet move apart (not one motion):
+    one rigid body cut in pieces slid along itself. A long lid under a base alignment slid along the base's
+    length is explained in two such pieces (103100's stapler misaligned: 68.84 deg both, 0.23 apart), and
+    they explained more moved points than the lid as one body under the true alignment; two parts of one
+    object turning alike and sliding on each other are rare."""
+    out = []
     turned = [rotation_angle_deg(p.T) > turned_deg for p in parts]
     for i, a in enumerate(parts):
         tree_a = None
@@ -618,8 +625,36 @@ def _pieces_turned_alike(parts: list[moving_parts.MovingPart], P: np.ndarray, vo
             tree_a = tree_a if tree_a is not None else cKDTree(P[a.idx_start])
             d, _ = neighbours.query(tree_a, P[b.idx_start], distance_upper_bound=touch * voxel)
             if np.isfinite(d).any():
-                out.add(i if len(a.idx_start) < len(b.idx_start) else j)
+                out.append((i, j))
     return out
+
+
+def _join_turned_alike(found: list[moving_parts.MovingPart], motions: list[np.ndarray], rescanned: list[int], S,
+                       tree_q: cKDTree, Qn, voxel: float, notes: list[str]) -> None:
+    """In place: two found parts that are one rigid body cut in pieces (_turned_alike_pairs, on their refined
+    motions) become one part, with the motion of the two that lands more of their joined start points on the
+    other state's surface (tree_q: the end surface's KD-tree, start world, normals Qn); `rescanned` (indices
+    into motions) is renumbered. 103100 at capture
+    seed 1: its stapler body, turned 107.6 deg, came out as three parts, one of them with its pivot 0.36
+    units off (Axis Pos 0.361 on the body, Part Motion 41 deg, two extra joints)."""
+    while True:
+        now = [moving_parts.MovingPart(motions[k], p.idx_start, p.idx_end, p.score)
+               for k, p in enumerate(found, start=1)]
+        pairs = _turned_alike_pairs(now, S.points, voxel)
+        if not pairs:
+            return
+        i, j = pairs[0]
+        idx = np.union1d(found[i].idx_start, found[j].idx_start)
+        shares = [part_motion.surface_share(motions[k + 1], S.points[idx], S.normals[idx], tree_q, Qn, 2.0 * voxel)
+                  for k in (i, j)]
+        keep, gone = (i, j) if shares[0] >= shares[1] else (j, i)
+        notes.append(f"part_{gone + 1} ({len(found[gone].idx_start)} points) joined part_{keep + 1}: they turn alike "
+                     f"and touch, one body cut in pieces; part_{keep + 1}'s motion lands {max(shares):.3f} of "
+                     f"their points on the other state's surface, part_{gone + 1}'s {min(shares):.3f}")
+        found[keep].idx_start = idx
+        found[keep].idx_end = np.union1d(found[i].idx_end, found[j].idx_end)
+        del found[gone], motions[gone + 1]
+        rescanned[:] = [k - (k > gone + 1) for k in rescanned if k != gone + 1]
 
 
 def simplest(explanations: list[Explanation], tie: float = 0.01, points: np.ndarray | None = None,
