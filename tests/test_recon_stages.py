@@ -522,6 +522,68 @@ def test_a_lid_explained_in_two_slid_pieces_loses_to_the_lid_as_one():
     assert flap.unexplained == 0.0
 
 
+def test_a_symmetric_base_turned_otherwise_with_the_same_parts_loses_to_the_least_travel():
+    # 179's chair at capture seed 1: every turn of its five-legged base explains its seat by the same turn in
+    # the world, and the 72-degree one left fewer moved points unexplained (each turn finds other points
+    # moved): the same account of the parts, so the travel decides
+    from iaao_twin.reconstruct import Explanation, simplest
+
+    rng = np.random.default_rng(5)
+    voxel = 0.01
+    P, _ = _box_surface([-0.3, -0.3, 0.0], [0.3, 0.3, 0.3], voxel, rng)  # square: four turns fit
+    seat = np.flatnonzero(P[:, 2] > 0.25)
+    T_seat = joint_transform("revolute", [0, 0, 0], [0, 0, 1], np.deg2rad(105))
+    turn = _rigid([0, 0, np.pi / 2], [0, 0, 0])
+    part = lambda T: [moving_parts.MovingPart(T, seat, seat, 100)]  # noqa: E731
+    still = Explanation(np.eye(4), part(T_seat), None, None, 0.12, 0.40)
+    turned = Explanation(turn, part(turn @ T_seat), None, None, 0.10, 0.60)  # the seat's world motion again
+    assert simplest([still, turned]) == 1  # by the unexplained share alone
+    assert simplest([still, turned], points=P, voxel=voxel) == 0
+    # a turned base whose seat moves otherwise in the world is another account: the data term decides
+    other = Explanation(turn, part(T_seat), None, None, 0.10, 0.60)
+    assert simplest([still, other], points=P, voxel=voxel) == 1
+    # under the same alignment, fewer points on the parts is not a reason to win
+    fewer = Explanation(np.eye(4), [moving_parts.MovingPart(T_seat, seat[:10], seat[:10], 10)], None, None,
+                        0.12, 0.30)
+    best = Explanation(np.eye(4), part(T_seat), None, None, 0.10, 0.40)
+    assert simplest([fewer, best], points=P, voxel=voxel) == 1
+
+
+def test_pieces_of_one_body_turned_alike_join_under_the_motion_that_lands_them():
+    # 103100 at capture seed 1: the stapler's body came out as pieces that turn alike, one of them with its
+    # pivot 0.36 units off (slid along the body); they become one part under the true motion, and a door
+    # touching them that turns otherwise stays a part of its own
+    from types import SimpleNamespace
+
+    from iaao_twin.reconstruct import _join_turned_alike
+
+    rng = np.random.default_rng(21)
+    voxel = 0.01
+    body, body_n = _box_surface([0.0, -0.1, 0.0], [1.2, 0.1, 0.05], voxel, rng)
+    door, door_n = _box_surface([-0.3, -0.1, 0.0], [0.0, 0.1, 0.05], voxel, rng)
+    P, N = np.r_[body, door], np.r_[body_n, door_n]
+    nb = len(body)
+    T_true = joint_transform("revolute", [1.2, 0.0, 0.0], [0, 1, 0], np.deg2rad(60))
+    T_door = joint_transform("revolute", [0.0, 0.0, 0.0], [0, 1, 0], np.deg2rad(30))
+    Q = np.r_[transform_points(T_true, body), transform_points(T_door, door)]
+    Qn = np.r_[body_n @ T_true[:3, :3].T, door_n @ T_door[:3, :3].T]
+    T_slid = _rigid([0, 0, 0], T_true[:3, :3] @ [0.3, 0.0, 0.0]) @ T_true
+    near_end = np.flatnonzero(P[:nb, 0] > 0.8)  # by the hinge: the smaller piece, under the true motion
+    far_end = np.flatnonzero(P[:nb, 0] <= 0.8)
+    door_idx = nb + np.arange(len(door))
+    found = [moving_parts.MovingPart(T_slid, far_end, far_end, 50),
+             moving_parts.MovingPart(T_true, near_end, near_end, 100),
+             moving_parts.MovingPart(T_door, door_idx, door_idx, 80)]
+    motions = [np.eye(4), T_slid, T_true, T_door]
+    rescanned, notes = [2, 3], []
+    _join_turned_alike(found, motions, rescanned, SimpleNamespace(points=P, normals=N), cKDTree(Q), Qn, voxel, notes)
+    assert len(found) == 2 and len(motions) == 3 and len(notes) == 1
+    assert np.allclose(motions[1], T_true) and np.allclose(motions[2], T_door)
+    assert np.array_equal(found[0].idx_start, np.arange(nb))
+    assert np.array_equal(found[1].idx_start, door_idx)
+    assert rescanned == [1, 2]
+
+
 def test_a_piece_split_off_a_rescanned_lid_joins_it_and_a_door_stays():
     # 103100 misaligned: the lid's tip was found as a part of its own (a long "slide") while the lid's pivot
     # was off; once hinge_valley corrected the lid's turn, the tip's points land under it better than under
