@@ -634,9 +634,9 @@ def _join_turned_alike(found: list[moving_parts.MovingPart], motions: list[np.nd
     """In place: two found parts that are one rigid body cut in pieces (_turned_alike_pairs, on their refined
     motions) become one part, with the motion of the two that lands more of their joined start points on the
     other state's surface (tree_q: the end surface's KD-tree, start world, normals Qn); `rescanned` (indices
-    into motions) is renumbered. 103100 at capture
-    seed 1: its stapler body, turned 107.6 deg, came out as three parts, one of them with its pivot 0.36
-    units off (Axis Pos 0.361 on the body, Part Motion 41 deg, two extra joints)."""
+    into motions) is renumbered. 103100 at capture seed 1: its stapler body, turned 107.6 deg, came out as
+    three parts, one of them with its pivot 0.36 units off (Axis Pos 0.361 on the body, Part Motion 41 deg,
+    two extra joints)."""
     while True:
         now = [moving_parts.MovingPart(motions[k], p.idx_start, p.idx_end, p.score)
                for k, p in enumerate(found, start=1)]
@@ -648,9 +648,10 @@ def _join_turned_alike(found: list[moving_parts.MovingPart], motions: list[np.nd
         shares = [part_motion.surface_share(motions[k + 1], S.points[idx], S.normals[idx], tree_q, Qn, 2.0 * voxel)
                   for k in (i, j)]
         keep, gone = (i, j) if shares[0] >= shares[1] else (j, i)
-        notes.append(f"part_{gone + 1} ({len(found[gone].idx_start)} points) joined part_{keep + 1}: they turn alike "
-                     f"and touch, one body cut in pieces; part_{keep + 1}'s motion lands {max(shares):.3f} of "
-                     f"their points on the other state's surface, part_{gone + 1}'s {min(shares):.3f}")
+        notes.append(f"two parts found turning {rotation_angle_deg(motions[keep + 1]):.1f} deg alike and touching "
+                     f"({len(found[keep].idx_start)} and {len(found[gone].idx_start)} start points) are one body "
+                     f"cut in pieces and became one: the motion kept lands {max(shares):.3f} of their points on "
+                     f"the other state's surface, the other {min(shares):.3f}")
         found[keep].idx_start = idx
         found[keep].idx_end = np.union1d(found[i].idx_end, found[j].idx_end)
         del found[gone], motions[gone + 1]
