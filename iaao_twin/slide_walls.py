@@ -24,7 +24,14 @@ where the part ends (3763's cap, continued down the inside of its bottle, which 
 continuation is the surface of those columns (a voxel surface in the slide's frame), added to the part's
 mesh; the twin's notes say how far it reaches.
 
-With gravity (`up` given) a part that slides horizontally also gets a floor: a drawer under another one
+With gravity (`up` given) a part that rises out of the top of its body gets nothing: it rests on the body
+(a lid on its pot, a cap on its bottle), and what hides its lower rim is the body's opening, not a wall
+running on below it. Where the lid sits inside its pot's rim, the rim's ends vanish behind the pot's walls
+like a drawer's, and nothing the cameras saw stops the columns before the pot's bottom (100015 with depth
+noise, whose TSDF reached 1.5 voxels further into the rim than clean: 322 columns, 0.12 units down, and a
+panel across the pot, CD-m 0.34 -> 8.17). A telescoping part that rises (a pump's stem) stays as seen.
+
+With gravity a part that slides horizontally also gets a floor: a drawer under another one
 shows no camera its bottom, inside or out (the cameras look down, and the drawer above covers it), so its
 bottom has no seen end to continue. A row of cells across the continued cells' span (the part's own
 bottom's, where it was seen; else the lowest continued cell's) is marched back like the walls, from the
@@ -61,6 +68,7 @@ class SlideWallsConfig:
     max_ran_out: float = 0.25  # ... and at most this fraction of those may run out of the body
     samples_per_voxel_area: float = 4.0  # surface samples of the part per voxel area (its cross-section)
     horizontal_cos: float = 0.3  # with `up`: a slide this close to horizontal gets a floor under its walls
+    rising_cos: float = 0.9  # with `up`: a part sticking out this close to up rises out of the body's top
     min_back_share: float = 0.1  # the part's own back: a panel holding this share of its surface across the slide
 
 
@@ -92,7 +100,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     views : each state's images, pixel labels, map from the start world and the part's offset there.
     voxel : cell size (metres).
     up : (3,) the world's up (gravity known), or None. A part sliding horizontally then also gets a floor
-        under its walls, where no view saw through (see the module docstring).
+        under its walls, where no view saw through, and one rising out of the body's top gets nothing (see
+        the module docstring).
     """
     cfg = config or SlideWallsConfig()
     d = np.asarray(direction, dtype=np.float64)
@@ -104,6 +113,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     X, face = _sample(mesh, n_samples, seed)
     # "out": the way the part sticks out of the body; the body lies behind it
     out = d if (X.mean(0) - np.median(B, 0)) @ d >= 0 else -d
+    if up is not None and out @ np.asarray(up, float) > cfg.rising_cos:
+        return None
     offsets = np.array([v.offset * (d @ out) for v in views])  # along out
     closed, opened = float(offsets.min()), views[int(np.argmax(offsets))]
     e1, e2 = perpendicular_basis(out)

@@ -1,5 +1,6 @@
 """A drawer's walls, hidden inside the body in both states, continued along its slide (slide_walls); a lid
-lifted off a pot, whose rim ends in plain sight, gets nothing."""
+lifted off a pot, whose rim ends in plain sight, gets nothing, and with gravity nor does one whose skirt
+hangs inside the pot's rim."""
 
 from __future__ import annotations
 
@@ -134,6 +135,32 @@ def test_a_lid_lifted_off_a_pot_gets_no_walls(tmp_path):
     views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08, axis=2), 0.08)]
     sw = slide_walls(seen, 1, np.array([0, 0, 1.0]), bp, bn, views, VOXEL)
     assert sw is None or sw.length < 3 * VOXEL
+
+
+def test_a_lid_inside_its_pots_rim_gets_no_walls_with_gravity(tmp_path):
+    # a plate resting on the pot's walls with a skirt hanging inside them, lifted 6 cm at the end: the
+    # skirt's seen ends (its lower 2 cm stay behind the pot's walls) vanish like a drawer's, and nothing
+    # seen stops its columns before the pot's bottom; gravity says the lid rests on the pot (100015 with
+    # depth noise)
+    pot = [box_between((-0.15, -0.15, 0), (0.15, -0.14, 0.2)), box_between((-0.15, 0.14, 0), (0.15, 0.15, 0.2)),
+           box_between((-0.15, -0.15, 0), (-0.14, 0.15, 0.2)), box_between((0.14, -0.15, 0), (0.15, 0.15, 0.2)),
+           box_between((-0.15, -0.15, 0), (0.15, 0.15, 0.01))]
+    lid = [box_between((-0.16, -0.16, 0.2), (0.16, 0.16, 0.215)),
+           box_between((-0.135, -0.135, 0.12), (-0.125, 0.135, 0.2)),
+           box_between((0.125, -0.135, 0.12), (0.135, 0.135, 0.2)),
+           box_between((-0.135, -0.135, 0.12), (0.135, -0.125, 0.2)),
+           box_between((-0.135, 0.125, 0.12), (0.135, 0.135, 0.2))]
+    start = _views([pot, lid], [(0, 0, 0), (0, 0, 0)])
+    end = _views([pot, lid], [(0, 0, 0), (0, 0, 0.06)])
+    seen = _seen_mesh(tmp_path, start, end, _translation(-0.06, axis=2))
+    bp, bf = _samples(pot)
+    bn = trimesh.util.concatenate(pot).face_normals[bf]
+    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.06, axis=2), 0.06)]
+    free = slide_walls(seen, 1, np.array([0, 0, 1.0]), bp, bn, views, VOXEL)
+    # without gravity the walls run down to the pot's bottom (0.11 below the skirt's seen end; its own end
+    # is 0.015 below it)
+    assert free is not None and free.length > 0.05
+    assert slide_walls(seen, 1, np.array([0, 0, 1.0]), bp, bn, views, VOXEL, up=np.array([0, 0, 1.0])) is None
 
 
 def _translation(t, axis=0):
