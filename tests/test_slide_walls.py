@@ -120,19 +120,30 @@ def test_a_covered_drawer_gets_a_floor_under_its_walls_with_gravity(tmp_path):
     assert covered[True] < 0.5 and covered[False] > 0.8, covered
 
 
+def _pot():
+    """A pot's walls (0.3 wide, 0.2 high) and bottom."""
+    return [box_between((-0.15, -0.15, 0), (0.15, -0.14, 0.2)), box_between((-0.15, 0.14, 0), (0.15, 0.15, 0.2)),
+            box_between((-0.15, -0.15, 0), (-0.14, 0.15, 0.2)), box_between((0.14, -0.15, 0), (0.15, 0.15, 0.2)),
+            box_between((-0.15, -0.15, 0), (0.15, 0.15, 0.01))]
+
+
+def _lid_lifted(tmp_path, pot, lid, lift):
+    """The lid on the pot at the start and lifted by `lift` at the end: (its TSDF mesh over both states,
+    pot samples (n, 3) and their normals (n, 3), the two StateViews)."""
+    start = _views([pot, lid], [(0, 0, 0), (0, 0, 0)])
+    end = _views([pot, lid], [(0, 0, 0), (0, 0, lift)])
+    seen = _seen_mesh(tmp_path, start, end, _translation(-lift, axis=2))
+    bp, bf = _samples(pot)
+    bn = trimesh.util.concatenate(pot).face_normals[bf]
+    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(lift, axis=2), lift)]
+    return seen, bp, bn, views
+
+
 def test_a_lid_lifted_off_a_pot_gets_no_walls(tmp_path):
-    pot = [box_between((-0.15, -0.15, 0), (0.15, -0.14, 0.2)), box_between((-0.15, 0.14, 0), (0.15, 0.15, 0.2)),
-           box_between((-0.15, -0.15, 0), (-0.14, 0.15, 0.2)), box_between((0.14, -0.15, 0), (0.15, 0.15, 0.2)),
-           box_between((-0.15, -0.15, 0), (0.15, 0.15, 0.01))]
     lid = [box_between((-0.16, -0.16, 0.2), (0.16, 0.16, 0.215)), box_between((-0.16, -0.16, 0.17), (-0.15, 0.16, 0.2)),
            box_between((0.15, -0.16, 0.17), (0.16, 0.16, 0.2)), box_between((-0.16, -0.16, 0.17), (0.16, -0.15, 0.2)),
            box_between((-0.16, 0.15, 0.17), (0.16, 0.16, 0.2))]  # a plate with a rim over the pot's walls
-    start = _views([pot, lid], [(0, 0, 0), (0, 0, 0)])
-    end = _views([pot, lid], [(0, 0, 0), (0, 0, 0.08)])
-    seen = _seen_mesh(tmp_path, start, end, _translation(-0.08, axis=2))
-    bp, bf = _samples(pot)
-    bn = trimesh.util.concatenate(pot).face_normals[bf]
-    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08, axis=2), 0.08)]
+    seen, bp, bn, views = _lid_lifted(tmp_path, _pot(), lid, 0.08)
     sw = slide_walls(seen, 1, np.array([0, 0, 1.0]), bp, bn, views, VOXEL)
     assert sw is None or sw.length < 3 * VOXEL
 
@@ -142,20 +153,12 @@ def test_a_lid_inside_its_pots_rim_gets_no_walls_with_gravity(tmp_path):
     # skirt's seen ends (its lower 2 cm stay behind the pot's walls) vanish like a drawer's, and nothing
     # seen stops its columns before the pot's bottom; gravity says the lid rests on the pot (100015 with
     # depth noise)
-    pot = [box_between((-0.15, -0.15, 0), (0.15, -0.14, 0.2)), box_between((-0.15, 0.14, 0), (0.15, 0.15, 0.2)),
-           box_between((-0.15, -0.15, 0), (-0.14, 0.15, 0.2)), box_between((0.14, -0.15, 0), (0.15, 0.15, 0.2)),
-           box_between((-0.15, -0.15, 0), (0.15, 0.15, 0.01))]
     lid = [box_between((-0.16, -0.16, 0.2), (0.16, 0.16, 0.215)),
            box_between((-0.135, -0.135, 0.12), (-0.125, 0.135, 0.2)),
            box_between((0.125, -0.135, 0.12), (0.135, 0.135, 0.2)),
            box_between((-0.135, -0.135, 0.12), (0.135, -0.125, 0.2)),
            box_between((-0.135, 0.125, 0.12), (0.135, 0.135, 0.2))]
-    start = _views([pot, lid], [(0, 0, 0), (0, 0, 0)])
-    end = _views([pot, lid], [(0, 0, 0), (0, 0, 0.06)])
-    seen = _seen_mesh(tmp_path, start, end, _translation(-0.06, axis=2))
-    bp, bf = _samples(pot)
-    bn = trimesh.util.concatenate(pot).face_normals[bf]
-    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.06, axis=2), 0.06)]
+    seen, bp, bn, views = _lid_lifted(tmp_path, _pot(), lid, 0.06)
     free = slide_walls(seen, 1, np.array([0, 0, 1.0]), bp, bn, views, VOXEL)
     # without gravity the walls run down to the pot's bottom (0.11 below the skirt's seen end; its own end
     # is 0.015 below it)
