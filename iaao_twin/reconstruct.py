@@ -239,8 +239,12 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     with timer("refine_motion"):
         # the base's alignment again, on the base alone (the first pass saw the moving parts too)
         base_e = lab_e == 0
-        G = global_align.icp(E.points[base_e], E.normals[base_e], S.points[lab_s == 0], S.normals[lab_s == 0],
-                             G, max_dist=1.5 * voxel, iters=30)
+        if min(base_e.sum(), (lab_s == 0).sum()) >= min_points:
+            G = global_align.icp(E.points[base_e], E.normals[base_e], S.points[lab_s == 0],
+                                 S.normals[lab_s == 0], G, max_dist=1.5 * voxel, iters=30)
+        else:  # 103100 at capture seed 2: every start point went to a part (the whole body among them)
+            notes.append(f"base: {int((lab_s == 0).sum())} start and {int(base_e.sum())} end points after the "
+                         "labels, fewer than a part's: its alignment is not refined and may be wrong")
         Q = transform_points(G, E.points)
         Qn = E.normals @ G[:3, :3].T
         tree_q = cKDTree(Q)  # the end surface in the start world, for this stage and those after it
