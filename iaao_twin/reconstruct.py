@@ -238,12 +238,12 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                 lab_e[p.idx_end] = k
     with timer("refine_motion"):
         # the base's alignment again, on the base alone (the first pass saw the moving parts too)
-        base_e = lab_e == 0
-        if min(base_e.sum(), (lab_s == 0).sum()) >= min_points:
-            G = global_align.icp(E.points[base_e], E.normals[base_e], S.points[lab_s == 0],
-                                 S.normals[lab_s == 0], G, max_dist=1.5 * voxel, iters=30)
+        base_s, base_e = lab_s == 0, lab_e == 0
+        if min(base_s.sum(), base_e.sum()) >= min_points:
+            G = global_align.icp(E.points[base_e], E.normals[base_e], S.points[base_s], S.normals[base_s], G,
+                                 max_dist=1.5 * voxel, iters=30)
         else:  # 103100 at capture seed 2: every start point went to a part (the whole body among them)
-            notes.append(f"base: {int((lab_s == 0).sum())} start and {int(base_e.sum())} end points after the "
+            notes.append(f"base: {int(base_s.sum())} start and {int(base_e.sum())} end points after the "
                          "labels, fewer than a part's: its alignment is not refined and may be wrong")
         Q = transform_points(G, E.points)
         Qn = E.normals @ G[:3, :3].T
@@ -356,19 +356,21 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
         near = np.isfinite(d)
         turns.append((_travel(G, S.points[near], S.n), G, near))
     done: list[Explanation] = []
+    lead = np.inf  # the travel of the simplest explanation so far
     n_turns = 0
     # the least-moving turns first: their explanations rule the others out soonest (179's chair: the
     # unturned base, then its 72-degree turn would have cost 100 s)
     for floor_lb, G, near in sorted(turns, key=lambda x: x[0]):
-        if done and done[simplest(done, tie, S.points, voxel)].travel <= floor_lb:
+        if lead <= floor_lb:
             continue
         Q, Qn, moved_s, moved_e, pools = _change(data, G, voxel, near_s=near)
         worked = False
         floors = [(_travel(G, S.points[~a], S.n), a, b, h) for a, b, h in pools]
         for floor, pool_s, pool_e, hidden in sorted(floors, key=lambda x: x[0]):
-            if done and done[simplest(done, tie, S.points, voxel)].travel <= floor:
+            if lead <= floor:
                 continue
             done.append(_explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, min_points, cfg))
+            lead = done[simplest(done, tie, S.points, voxel)].travel
             worked = True
         n_turns += worked
     return done[simplest(done, tie, S.points, voxel)], n_turns
