@@ -214,10 +214,21 @@ def yaw_hypotheses(sup_s: np.ndarray, sup_e: np.ndarray, step_deg: float = 15.0)
     return out
 
 
+def untilted(T: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """(4, 4) T with its rotation replaced by the nearest turn about world z (Frobenius), translated so
+    that the centroid of the (n, 3) points lands where T put it: an object standing on the ground in both
+    states has turned about z only."""
+    R = T[:3, :3]
+    U = rot_z(float(np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])))
+    c = points.mean(0)
+    U[:3, 3] = R @ c + T[:3, 3] - U[:3, :3] @ c
+    return U
+
+
 def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e: np.ndarray,
                  voxel: float, gravity: bool = True, seed: int = 0, max_points: int = 3000,
                  max_tilt_deg: float = 10.0, tie: float = 0.01,
-                 support_gate: float = 0.1, ground_tol: float = 2.5, ground_gate: float = 0.1,
+                 support_gate: float = 0.1, ground_tol: float = 1.75, ground_gate: float = 0.1,
                  ambiguity: float = 0.05, distinct_deg: float = 10.0, max_alternatives: int = 3,
                  least_turn_share: float = 0.5, least_turn_support: float = 0.5,
                  distinct_shift: float = 0.05) -> AlignResult:
@@ -267,7 +278,10 @@ def align_states(pts_s: np.ndarray, nrm_s: np.ndarray, pts_e: np.ndarray, nrm_e:
     n_yaw = len(hyps) - 1
     feat_e, feat_s = fpfh_features(ce, cne, coarse), fpfh_features(cs, cns, coarse)
     for k in range(2):
-        hyps.append(fpfh_ransac(ce, cne, cs, cns, coarse, seed=seed + k, src_feat=feat_e, dst_feat=feat_s))
+        T = fpfh_ransac(ce, cne, cs, cns, coarse, seed=seed + k, src_feat=feat_e, dst_feat=feat_s)
+        # the ICP below turns about z only: a match's tilt would stay (100015 at capture seed 2: its lid,
+        # risen 0.018, matched with the pot tilted 1.4 degrees and explained more points than the upright pot)
+        hyps.append(untilted(T, ce) if gravity else T)
 
     tree = cKDTree(pts_s)
     tree_sup = cKDTree(cs[sup_s])

@@ -49,6 +49,8 @@ class ReconstructConfig:
     min_part_fraction: float = field(default=0.004, metadata={
         "help": "smallest moving part, as a fraction of the object's points"})
     max_parts: int = field(default=12, metadata={"help": "most moving parts to look for"})
+    changed_share: float = field(default=0.02, metadata={
+        "help": "when no part is found, a note says so if this share of the points changed all the same"})
     min_confidence: float = field(default=0.5, metadata={
         "help": "joints below this confidence are flagged in twin.json notes and the summary"})
     features: bool = field(default=True, metadata={
@@ -290,6 +292,12 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     with timer("joint_fit"):
         joints, part_names, dropped = _fit_joints(S.points, S.normals, lab_s, Qn, tree_q, lab_e, motions,
                                                   tree_parents, voxel, end_view, cfg, notes)
+        if not joints and ex.unexplained >= cfg.changed_share:
+            # a motion between the change test's two tolerances (2 and 3 voxels) leaves its points hidden,
+            # not moved, on one side: 100015's lid risen 0.018 (2.4 voxels) at capture seed 2
+            notes.append(f"{ex.unexplained:.0%} of the points changed between the states but no rigid motion "
+                         f"explains them: a part may have moved too little to be found (about 3 voxels, "
+                         f"{3 * voxel:.3g} units) or the change is not rigid")
         for k in dropped:  # no joint explains their motion: their points are left out (-1), no mesh
             lab_s[lab_s == k] = -1
             lab_e[lab_e == k] = -1

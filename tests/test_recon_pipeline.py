@@ -58,6 +58,7 @@ def test_no_motion_is_one_rigid_body(tmp_path):
     res = reconstruct(ReconstructConfig(capture=cap, out=tmp_path / "twin", progress=False))
     assert res.twin.joints == []
     assert any("no articulated part" in n for n in res.twin.notes)
+    assert not any("changed between the states" in n for n in res.twin.notes)  # nothing did
     assert [p.id for p in res.twin.parts] == ["base"]
 
 

@@ -373,21 +373,32 @@ def _disk(radius, z, step, rng):
     return np.c_[r * np.cos(phi), r * np.sin(phi), np.full(n, z)], np.tile([0.0, 0.0, 1.0], (n, 1))
 
 
-def test_global_alignment_keeps_a_pot_on_the_ground_when_its_lid_lifts():
+@pytest.mark.parametrize("lift", [0.016, 0.022])  # 2 voxels (100015 at capture seed 2: 2.4) and 2.75
+def test_global_alignment_keeps_a_pot_on_the_ground_when_its_lid_lifts(lift):
     # a pot's vertical wall leaves the height free and its lid is its largest flat face: fitting all points
     # lifts the body with the lid (100015); both states stand on the same ground, so the height is kept
+    # (the ground heights agree within 1.3 voxels, a lift beyond 1.75 is refitted), and no turn is tilted
     rng = np.random.default_rng(7)
     W, WN = _cylinder_wall(0.3, 0.0, 0.4, 0.008, rng)
     H, HN = _box_surface([0.3, -0.08, 0.2], [0.45, 0.08, 0.32], 0.008, rng)  # a handle: the pot has one yaw
     L, LN = _disk(0.31, 0.405, 0.006, rng)
     K, KN = _box_surface([-0.04, -0.04, 0.405], [0.04, 0.04, 0.45], 0.006, rng)
     lid_p, lid_n = np.r_[L, K], np.r_[LN, KN]
-    lift = np.array([0.0, 0.0, 0.022])  # within the last fit's reach (3 voxels), beyond the ground's 2.5
     start_p, start_n = np.r_[W, H, lid_p], np.r_[WN, HN, lid_n]
-    end_p, end_n = np.r_[W, H, lid_p + lift], start_n.copy()
+    end_p, end_n = np.r_[W, H, lid_p + [0.0, 0.0, lift]], start_n.copy()
     r = global_align.align_states(start_p, start_n, end_p, end_n, voxel=0.008)
     assert part_motion.rotation_angle_deg(r.T_start_from_end) < 0.5
     assert abs(r.T_start_from_end[2, 3]) < 0.008
+    assert all(T[2, 2] > 1 - 1e-9 for T in [r.T_start_from_end] + r.alternatives)
+
+
+def test_a_tilted_match_keeps_its_heading_and_where_it_puts_the_points():
+    points = np.random.default_rng(3).random((50, 3))
+    T = _rigid([0.03, -0.02, 0.7], [0.1, -0.2, 0.05])
+    U = global_align.untilted(T, points)
+    assert np.allclose(U[:3, 2], [0, 0, 1]) and np.allclose(U[2, :3], [0, 0, 1])
+    assert abs(np.arctan2(U[1, 0], U[0, 0]) - 0.7) < 0.03
+    assert np.allclose(transform_points(U, points).mean(0), transform_points(T, points).mean(0))
 
 
 def test_global_alignment_ignores_the_support_when_the_states_stand_on_different_parts():
