@@ -9,7 +9,8 @@ gravity without their tilt); each is refined with point-to-plane ICP (turning ab
 kept while slab meets slab) and scored first by how well it lands the end's support slab on the start's:
 the hypotheses within `support_gate` of the best one then compete on the fraction of all points they
 explain (all of them do when the two states' ground heights disagree: the lowest slab is then not the
-base's in both). Without the gravity prior the score is the fraction of points explained (the largest rigid group is the base).
+base's in both). Without the gravity prior the score is the fraction of points explained (the largest
+rigid group is the base).
 Both states stand on the same ground: a fit that lifts the object off it (vertical walls leave the
 height free, and a lid pulls it up) is refitted at the ground's height. A symmetric body explains
 several turns about as well, and a body symmetric by a turn (a five-legged chair base) carries its moving
