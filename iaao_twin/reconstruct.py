@@ -720,19 +720,26 @@ def _change(data: dict[str, StateData], G: np.ndarray, voxel: float, one_sided: 
     Q = transform_points(G, E.points)
     Qn = E.normals @ G[:3, :3].T
     tau, margin = 2.0 * voxel, 3.0 * voxel
+    if near_s is None:
+        near_s = np.isfinite(neighbours.query(cKDTree(Q), S.points, distance_upper_bound=tau)[0])
+    near_e = np.isfinite(neighbours.query(cKDTree(S.points), Q, distance_upper_bound=tau)[0])
     moved_s, hidden_s = moving_parts.change_masks(S.points, Q, data["end"].images, np.linalg.inv(G), tau,
                                                   margin, near=near_s)
-    moved_e, hidden_e = moving_parts.change_masks(Q, S.points, data["start"].images, np.eye(4), tau, margin)
+    moved_e, hidden_e = moving_parts.change_masks(Q, S.points, data["start"].images, np.eye(4), tau, margin,
+                                                  near=near_e)
     n_s, n_e = np.count_nonzero(moved_s), np.count_nonzero(moved_e)
     # one-sided evidence: a lid that closed leaves its open place empty (moved at the start) but lies where
     # no start camera could look (hidden at the end, 100015: 19,800 moved start points, 500 end ones); the
-    # hidden points then stand in as the other side of the motion. Only then: every other shared asset and
-    # built-in scene has ratios of 0.2 or more, and at 0.2 (storage) the hidden points gave an extra part
+    # points with no counterpart within tau then stand in as the other side of the motion: the hidden ones,
+    # and those just behind the other state's surface, within the margin (100015 at capture seed 2: its lid
+    # risen 2.4 voxels, 19,188 moved end points, 179 moved and 2 hidden start ones). Only then: every other
+    # shared asset and built-in scene has ratios of 0.2 or more, and at 0.2 (storage) the hidden points gave
+    # an extra part
     pool_s, pool_e = moved_s, moved_e
     if n_e < one_sided * n_s:
-        pool_e = moved_e | hidden_e
+        pool_e = moved_e | ~near_e
     elif n_s < one_sided * n_e:
-        pool_s = moved_s | hidden_s
+        pool_s = moved_s | ~near_s
     pools = [(pool_s, pool_e, False)]
     # a part that moves within its own footprint (100952's rocker tilting 8 deg) shows each state's moved
     # points where the other state's are hidden behind them: both states then have many hidden points

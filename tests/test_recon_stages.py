@@ -656,6 +656,55 @@ def test_a_closed_lid_is_hidden_not_moved_and_still_found():
     assert np.allclose(parts[0].T[:3, 3], [0, 0, -0.1], atol=0.002)
 
 
+def _looking_down(tilt_deg: float, azimuth_deg: float, dist: float = 1.0) -> np.ndarray:
+    """(4, 4) OpenGL camera pose dist from the origin, tilt_deg from straight above, looking at it."""
+    a, b = np.deg2rad(tilt_deg), np.deg2rad(azimuth_deg)
+    C = dist * np.array([np.sin(a) * np.cos(b), np.sin(a) * np.sin(b), np.cos(a)])
+    z = C / np.linalg.norm(C)
+    x = np.cross([-np.sin(b), np.cos(b), 0.0], z)
+    T = np.eye(4)
+    T[:3, :3] = np.c_[x / np.linalg.norm(x), np.cross(z, x / np.linalg.norm(x)), z]
+    T[:3, 3] = C
+    return T
+
+
+def _plane_depth(h: float, cams: np.ndarray, K: np.ndarray, size: int) -> np.ndarray:
+    """(V, size, size) depth of the horizontal plane z = h seen from cams (V, 4, 4) (OpenGL)."""
+    u, r = np.meshgrid(np.arange(size) + 0.5, np.arange(size) + 0.5)
+    d_cam = np.stack([(u - K[0, 2]) / K[0, 0], -(r - K[1, 2]) / K[1, 1], -np.ones_like(u)], -1)
+    return np.stack([(h - T[2, 3]) / (d_cam @ T[:3, :3].T)[..., 2] for T in cams]).astype(np.float32)
+
+
+def test_a_lid_risen_less_than_the_margin_pairs_its_start_points_with_the_moved_end_ones():
+    # a lid risen 2.4 voxels (100015 at capture seed 2): seen slantwise, its end points lie in the start's
+    # free space (moved); its start points lie behind the end's surface, within the change test's margin
+    # from above (neither moved nor hidden): the start points with no end point near stand in for them
+    from iaao_twin.reconstruct import StateData, _change
+
+    voxel, rise = 0.008, 0.019
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    cams = np.stack([_looking_down(0, 0)] + [_looking_down(50, az) for az in (0, 120, 240)])
+    g = np.arange(-0.1, 0.1 + 1e-9, 0.004)
+    X, Y = np.meshgrid(g, g)
+    lid = np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.12)]
+    data = {}
+    for name, z in (("start", 0.0), ("end", rise)):
+        n = len(lid)
+        G = gs.Gaussians(lid + [0, 0, z], np.full((n, 3), 0.5), np.tile([0.0, 0, 1], (n, 1)), np.full((n, 3), 0.004),
+                         np.ones(n), np.tile([1.0, 0, 0, 0], (n, 1)), np.ones(n, np.int32))
+        images = gs.StateImages(depth_m=_plane_depth(0.12 + z, cams, K, 64), mask=np.ones((4, 64, 64), bool),
+                                rgb=np.zeros((4, 64, 64, 3), np.uint8), K_cv=K, T_world_cam_gl=cams)
+        data[name] = StateData(None, images, G, None)
+    Q, Qn, moved_s, moved_e, pools = _change(data, np.eye(4), voxel)
+    assert moved_e.mean() > 0.5 and not moved_s.any()
+    (pool_s, pool_e, hidden), = pools
+    assert pool_s.all() and not hidden
+    S = data["start"].g
+    parts = moving_parts.split_moving(S.points, S.normals, pool_s, Q, Qn, pool_e, voxel, min_points=50)
+    assert len(parts) == 1  # a flat lid slides freely in its plane: its rise is what the data pin down
+    assert abs(parts[0].T[2, 3] - rise) < 0.002 and part_motion.rotation_angle_deg(parts[0].T) < 1.0
+
+
 def _plate_state(theta_deg: float, step: float, cams: np.ndarray, K: np.ndarray, size: int):
     """A 0.6 x 0.6 plate facing +x, tilted theta about the world y axis through its centre, in front of a
     wall at x = -0.1: the plate's front face points (n, 3), normals (n, 3), and ray-cast depth images
