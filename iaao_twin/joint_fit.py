@@ -28,6 +28,9 @@ class JointFitConfig:
     max_axis_dist: float = 1.5  # revolute axis within this many part sizes of the part's centre
     min_motion: float = 1e-4  # metres; a smaller motion is no motion
     max_slide_turn_voxels: float = 4.0  # a slide whose motion also turns the points more (RMS) fits no joint
+    # a motion carrying 95 % of a part's points less than this (the change test's tolerance) gets no joint:
+    # the smallest real one in the benches reaches 2.4 (100015's lid at capture seed 2), a wrong one 1.4
+    min_seen_motion_voxels: float = 2.0
 
 
 @dataclass

@@ -290,17 +290,20 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
     with timer("hinge_search"):
         _search_hinges(S.points, S.normals, lab_s, Q, Qn, tree_q, motions, tree_parents, voxel, end_view, notes)
     with timer("joint_fit"):
-        joints, part_names, dropped = _fit_joints(S.points, S.normals, lab_s, Qn, tree_q, lab_e, motions,
-                                                  tree_parents, voxel, end_view, cfg, notes)
+        joints, part_names, dropped, still = _fit_joints(S.points, S.normals, lab_s, Qn, tree_q, lab_e, motions,
+                                                         tree_parents, voxel, end_view, cfg, notes)
         if not joints and ex.unexplained >= cfg.changed_share:
-            # a motion between the change test's two tolerances (2 and 3 voxels) leaves its points hidden,
-            # not moved, on one side: 100015's lid risen 0.018 (2.4 voxels) at capture seed 2
+            # points that moved and that no found motion explains, or explained only by motions too small to
+            # fit (100015 at capture seed 2 before one-sided pools took the points under its risen lid)
             notes.append(f"{ex.unexplained:.0%} of the points changed between the states but no rigid motion "
                          f"explains them: a part may have moved too little to be found (about 3 voxels, "
                          f"{3 * voxel:.3g} units) or the change is not rigid")
         for k in dropped:  # no joint explains their motion: their points are left out (-1), no mesh
             lab_s[lab_s == k] = -1
             lab_e[lab_e == k] = -1
+        for k in still:  # moved too little to tell a joint: their points are their parent's
+            lab_s[lab_s == k] = tree_parents[k]
+            lab_e[lab_e == k] = tree_parents[k]
     twin = Twin(parts=[], joints=joints, global_motion=G, timings=timer.timings, notes=notes)
     with atomic_output_dir(Path(cfg.out), cfg.overwrite) as tmp:
         with timer("part_mesh"):
@@ -828,17 +831,30 @@ def _fit_joints(P, Pn, lab_s, Qn, tree_q, lab_e, motions, parents, voxel, end_vi
     front that ends up facing the floor is unseen, not unexplained (it made a right oven door look doubtful).
     A screw motion whose slide the data show gives two joints through a helper link `<part>_slider`.
     A part without children whose motion fits no joint (joint_fit.fits_a_joint) gets none and is returned
-    in `dropped`. Returns (joints, part names, dropped part indices).
+    in `dropped`; one whose joint carries 95 % of its points less than JointFitConfig.min_seen_motion_voxels
+    gets none either and is returned in `still`: the data cannot tell its joint (the cabinet at 32 x 256 px
+    with its door turned 1 degree and its drawer slid 2 mm: the two fronts found as one part slid 1.4
+    voxels, a "drawer" 11 degrees off). Returns (joints, part names, dropped, still part indices).
     """
     names = ["base"] + [f"part_{k}" for k in range(1, len(motions))]
     joints: list[Joint] = []
     dropped: list[int] = []
+    still: list[int] = []
+    fit_cfg = joint_fit.JointFitConfig()
     for k in range(1, len(motions)):
         pts, nrm = P[lab_s == k], Pn[lab_s == k]
         rel = np.linalg.inv(motions[parents[k]]) @ motions[k]
-        model = joint_fit.fit_joint(rel, pts)
+        model = joint_fit.fit_joint(rel, pts, fit_cfg)
         if model is None:
             notes.append(f"{names[k]} did not move measurably; kept as a rigid piece of its parent")
+            continue
+        moved = transform_points(model.transform(), pts) - pts  # what the joint would claim
+        reach = float(np.percentile(np.linalg.norm(moved, axis=1), 95)) if len(pts) else 0.0
+        if reach < fit_cfg.min_seen_motion_voxels * voxel and k not in parents:
+            notes.append(f"{names[k]} ({len(pts)} points) moved {reach:.3g} units (95th percentile), under "
+                         f"{fit_cfg.min_seen_motion_voxels:g} voxels: too little to tell its joint; its points "
+                         f"are {names[parents[k]]}'s")
+            still.append(k)
             continue
         if not joint_fit.fits_a_joint(model, voxel) and k not in parents:
             notes.append(f"{names[k]} ({len(pts)} points) left out: its motion fits no hinge and no slide (a "
@@ -872,7 +888,7 @@ def _fit_joints(P, Pn, lab_s, Qn, tree_q, lab_e, motions, parents, voxel, end_vi
             joints.append(j)
     if not joints:
         notes.append("no articulated part found: the object is one rigid body in both states")
-    return joints, names, dropped
+    return joints, names, dropped, still
 
 
 def _per_pixel(sd: StateData, per_gauss: np.ndarray, fill) -> np.ndarray:

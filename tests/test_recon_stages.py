@@ -705,6 +705,37 @@ def test_a_lid_risen_less_than_the_margin_pairs_its_start_points_with_the_moved_
     assert abs(parts[0].T[2, 3] - rise) < 0.002 and part_motion.rotation_angle_deg(parts[0].T) < 1.0
 
 
+@pytest.mark.parametrize("rise, joint", [(0.019, True), (0.011, False)])  # 2.4 and 1.4 voxels
+def test_a_part_moved_under_two_voxels_gets_no_joint_and_goes_to_its_parent(rise, joint):
+    # the cabinet at 32 x 256 px, its door turned 1 deg and its drawer slid 2 mm, came out as one part
+    # slid 1.4 voxels (a "drawer" 11 deg off); 100015's lid risen 2.4 voxels is a real, found joint
+    from iaao_twin.reconstruct import ReconstructConfig, _fit_joints
+
+    voxel = 0.008
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    cams = np.stack([_looking_down(0, 0)] + [_looking_down(50, az) for az in (0, 120, 240)])
+    g = np.arange(-0.1, 0.1 + 1e-9, 0.004)
+    X, Y = np.meshgrid(g, g)
+    lid = np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.12)]
+    base = lid + [0.3, 0, -0.12]
+    P, Pn = np.r_[base, lid], np.tile([0.0, 0, 1], (2 * len(lid), 1))
+    lab = np.r_[np.zeros(len(lid), int), np.ones(len(lid), int)]
+    T = np.eye(4)
+    T[2, 3] = rise
+    Q = np.r_[base, lid + [0, 0, rise]]
+    images = gs.StateImages(depth_m=_plane_depth(0.12 + rise, cams, K, 64), mask=np.ones((4, 64, 64), bool),
+                            rgb=np.zeros((4, 64, 64, 3), np.uint8), K_cv=K, T_world_cam_gl=cams)
+    notes: list[str] = []
+    joints, names, dropped, still = _fit_joints(P, Pn, lab.copy(), Pn, cKDTree(Q), lab.copy(), [np.eye(4), T], [-1, 0],
+                                                voxel, (images, np.eye(4), 3 * voxel), ReconstructConfig(), notes)
+    assert dropped == []
+    if joint:
+        assert [j.type for j in joints] == ["prismatic"] and still == []
+        assert abs(joints[0].value_end - rise) < 1e-6
+    else:
+        assert joints == [] and still == [1] and "too little to tell its joint" in notes[0]
+
+
 def _plate_state(theta_deg: float, step: float, cams: np.ndarray, K: np.ndarray, size: int):
     """A 0.6 x 0.6 plate facing +x, tilted theta about the world y axis through its centre, in front of a
     wall at x = -0.1: the plate's front face points (n, 3), normals (n, 3), and ray-cast depth images
