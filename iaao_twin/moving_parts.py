@@ -102,6 +102,11 @@ def visibility_votes(points: np.ndarray, obs: StateImages, margin: float,
     return free, occ
 
 
+def near_mask(points: np.ndarray, other_points: np.ndarray, tau: float) -> np.ndarray:
+    """(n,) bool: the (n, 3) points with one of the (m, 3) other points within tau."""
+    return np.isfinite(neighbours.query(cKDTree(other_points), points, distance_upper_bound=tau)[0])
+
+
 def change_masks(points: np.ndarray, other_points: np.ndarray, other_obs: StateImages,
                  T_other_from_this: np.ndarray, tau: float, margin: float, min_free: int = 2,
                  near: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -114,7 +119,7 @@ def change_masks(points: np.ndarray, other_points: np.ndarray, other_obs: StateI
     near : (n,) bool, the points with a point of the other state within tau, when the caller has them.
     """
     if near is None:
-        near = np.isfinite(neighbours.query(cKDTree(other_points), points, distance_upper_bound=tau)[0])
+        near = near_mask(points, other_points, tau)
     cand = np.flatnonzero(~near)
     moved = np.zeros(len(points), dtype=bool)
     hidden = np.zeros(len(points), dtype=bool)

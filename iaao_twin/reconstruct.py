@@ -362,9 +362,7 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
         # a lower bound of the floor, before the change detection: the points with an end point within tau
         # lie outside every pool (the cabinet's 180-degree turn at 64 x 512 px is then skipped without
         # carving: moving_parts 14.7 -> 13.0 s)
-        d, _ = neighbours.query(cKDTree(transform_points(G, E.points)), S.points,
-                                distance_upper_bound=2.0 * voxel)
-        near = np.isfinite(d)
+        near = moving_parts.near_mask(S.points, transform_points(G, E.points), 2.0 * voxel)
         turns.append((_travel(G, S.points[near], S.n), G, near))
     done: list[Explanation] = []
     lead = np.inf  # the travel of the simplest explanation so far
@@ -724,8 +722,8 @@ def _change(data: dict[str, StateData], G: np.ndarray, voxel: float, one_sided: 
     Qn = E.normals @ G[:3, :3].T
     tau, margin = 2.0 * voxel, 3.0 * voxel
     if near_s is None:
-        near_s = np.isfinite(neighbours.query(cKDTree(Q), S.points, distance_upper_bound=tau)[0])
-    near_e = np.isfinite(neighbours.query(cKDTree(S.points), Q, distance_upper_bound=tau)[0])
+        near_s = moving_parts.near_mask(S.points, Q, tau)
+    near_e = moving_parts.near_mask(Q, S.points, tau)
     moved_s, hidden_s = moving_parts.change_masks(S.points, Q, data["end"].images, np.linalg.inv(G), tau,
                                                   margin, near=near_s)
     moved_e, hidden_e = moving_parts.change_masks(Q, S.points, data["start"].images, np.eye(4), tau, margin,

@@ -675,6 +675,16 @@ def _plane_depth(h: float, cams: np.ndarray, K: np.ndarray, size: int) -> np.nda
     return np.stack([(h - T[2, 3]) / (d_cam @ T[:3, :3].T)[..., 2] for T in cams]).astype(np.float32)
 
 
+def _lid_from_above():
+    """Intrinsics (3, 3), four cameras (4, 4, 4) (one above, three 50 deg slantwise) and a flat 0.2 x 0.2 lid's
+    top (n, 3) at height 0.12."""
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    cams = np.stack([_looking_down(0, 0)] + [_looking_down(50, az) for az in (0, 120, 240)])
+    g = np.arange(-0.1, 0.1 + 1e-9, 0.004)
+    X, Y = np.meshgrid(g, g)
+    return K, cams, np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.12)]
+
+
 def test_a_lid_risen_less_than_the_margin_pairs_its_start_points_with_the_moved_end_ones():
     # a lid risen 2.4 voxels (100015 at capture seed 2): seen slantwise, its end points lie in the start's
     # free space (moved); its start points lie behind the end's surface, within the change test's margin
@@ -682,11 +692,7 @@ def test_a_lid_risen_less_than_the_margin_pairs_its_start_points_with_the_moved_
     from iaao_twin.reconstruct import StateData, _change
 
     voxel, rise = 0.008, 0.019
-    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
-    cams = np.stack([_looking_down(0, 0)] + [_looking_down(50, az) for az in (0, 120, 240)])
-    g = np.arange(-0.1, 0.1 + 1e-9, 0.004)
-    X, Y = np.meshgrid(g, g)
-    lid = np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.12)]
+    K, cams, lid = _lid_from_above()
     data = {}
     for name, z in (("start", 0.0), ("end", rise)):
         n = len(lid)
@@ -712,11 +718,7 @@ def test_a_part_moved_under_two_voxels_gets_no_joint_and_goes_to_its_parent(rise
     from iaao_twin.reconstruct import ReconstructConfig, _fit_joints
 
     voxel = 0.008
-    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
-    cams = np.stack([_looking_down(0, 0)] + [_looking_down(50, az) for az in (0, 120, 240)])
-    g = np.arange(-0.1, 0.1 + 1e-9, 0.004)
-    X, Y = np.meshgrid(g, g)
-    lid = np.c_[X.ravel(), Y.ravel(), np.full(X.size, 0.12)]
+    K, cams, lid = _lid_from_above()
     base = lid + [0.3, 0, -0.12]
     P, Pn = np.r_[base, lid], np.tile([0.0, 0, 1], (2 * len(lid), 1))
     lab = np.r_[np.zeros(len(lid), int), np.ones(len(lid), int)]
