@@ -72,6 +72,8 @@ class PartMeshConfig:
     isolated_voxels: float = 50.0  # a moving part's smaller piece this far from all its other pieces is dropped
     claimed_fraction: float = 0.5  # with state_images: a moving part's piece of keep_fraction or more, other
     # than its largest, is dropped when this fraction of its vertices were seen as the base's (see _claimed)
+    own_fraction: float = 0.5  # with state_images: a moving part's smaller piece is kept when this fraction of
+    # its vertices were seen as the part's own in both states (see _seen_own)
     max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
 
 
@@ -123,13 +125,13 @@ def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]]
     meshes = {}
     for k in sorted(volumes):
         keep = cfg.base_keep_fraction if k == 0 else cfg.keep_fraction
-        vacated = claimed = None
+        vacated = votes = None
         if state_images is not None and k != 0 and 0 in T_start_from_end and k in T_start_from_end:
             T_base, T_part = (np.linalg.inv(np.asarray(T_start_from_end[i], float)) for i in (0, k))
             margin = cfg.vacated_margin_voxels * voxel_size
             vacated = lambda x: _vacated(x, state_images, T_base, T_part, margin)  # noqa: E731
-            claimed = lambda x: _claimed(x, state_images, pixel_labels, k, T_part, margin)  # noqa: E731
-        m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size, keep, vacated, claimed)
+            votes = lambda x: _label_votes(x, state_images, pixel_labels, k, T_part, margin)  # noqa: E731
+        m = _clean(volumes[k].extract_triangle_mesh(), cfg, voxel_size, keep, vacated, votes)
         if m is not None:
             meshes[k] = m
     if timings is not None:
@@ -225,15 +227,16 @@ def _vacated(points: np.ndarray, images: dict, T_base: np.ndarray, T_part: np.nd
     return seen & (free > occ) & ~(free_moved > occ_moved)
 
 
-def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, vacated=None, claimed=None):
+def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, vacated=None, votes=None):
     """open3d TriangleMesh (from a TSDF of voxel_size metres) -> cleaned trimesh.Trimesh (vertex colours
     uint8), or None when empty. Connected pieces under keep_fraction of the largest's triangles are
     dropped, except with vacated ((n, 3) points -> (n,) bool, see _vacated) those of which
-    vacated_fraction or more of the triangles' corners are vacated. With claimed ((n, 3) points -> (n,)
-    bool, see _claimed), a piece of keep_fraction or more other than the largest is dropped when
-    claimed_fraction or more of its vertices (at most 200 of them, evenly picked) are claimed. Small
-    pieces have the vacated test instead: thin surface (12085's wire racks) is often labelled with the
-    base, and half of 12085's vacated pieces would be claimed."""
+    vacated_fraction or more of the triangles' corners are vacated, and with votes ((n, 3) points ->
+    _label_votes) those of which own_fraction or more of the vertices (at most 200, evenly picked) were
+    seen as the part's own in both states (_seen_own). With votes, a piece of keep_fraction or more other
+    than the largest is dropped when claimed_fraction or more of its vertices are claimed (_claimed).
+    Small pieces do not have the claimed test: thin surface (12085's wire racks) is often labelled with
+    the base, and half of 12085's vacated pieces would be claimed."""
     import trimesh
 
     mesh.remove_degenerate_triangles()
@@ -242,25 +245,28 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
     mesh.remove_unreferenced_vertices()
     if len(mesh.triangles) == 0:
         return None
-    cluster, n_tri = connected_pieces(np.asarray(mesh.triangles))
+    V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    cluster, n_tri = connected_pieces(F)
     main = n_tri >= keep_fraction * n_tri.max()
     keep = n_tri >= cfg.min_triangles
     small = keep & ~main
     if vacated is not None and small.any():
-        tri = np.asarray(mesh.triangles)[small[cluster]]
+        tri = F[small[cluster]]
         used, inv = np.unique(tri, return_inverse=True)
-        flags = vacated(np.asarray(mesh.vertices)[used])[inv.reshape(tri.shape)].mean(1)
+        flags = vacated(V[used])[inv.reshape(tri.shape)].mean(1)
         frac = np.bincount(cluster[small[cluster]], flags, minlength=len(n_tri)) / np.maximum(n_tri, 1)
-        keep &= main | (frac >= cfg.vacated_fraction)
-        keep &= ~_isolated(np.asarray(mesh.vertices), np.asarray(mesh.triangles), cluster, keep, keep & ~main,
-                           cfg.isolated_voxels * voxel_size)
+        ours = frac >= cfg.vacated_fraction
+        if votes is not None:
+            for p, idx in _piece_vertices(len(V), F, cluster, np.flatnonzero(small & ~ours)).items():
+                ours[p] = _seen_own(votes(V[idx])).mean() >= cfg.own_fraction
+        keep &= main | ours
+        keep &= ~_isolated(V, F, cluster, keep, keep & ~main, cfg.isolated_voxels * voxel_size)
     else:
         keep &= main
-    if claimed is not None:
-        V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    if votes is not None:
         others = np.flatnonzero(keep & main & (np.arange(len(n_tri)) != np.argmax(n_tri)))
         for p, idx in _piece_vertices(len(V), F, cluster, others).items():
-            keep[p] = claimed(V[idx]).mean() < cfg.claimed_fraction
+            keep[p] = _claimed(votes(V[idx])).mean() < cfg.claimed_fraction
     if not keep.any():
         return None
     mesh.remove_triangles_by_mask(~keep[cluster])
@@ -275,20 +281,17 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
     return tm if len(tm.faces) else None
 
 
-def _claimed(points: np.ndarray, images: dict, labels: dict, part: int, T_part: np.ndarray,
-             margin: float) -> np.ndarray:
-    """(n,) bool: start-world points of a part that more views of a state saw as base surface (label 0)
-    than as the part's own, in the start state where they are or in the end state where the part took
-    them (T_part (4, 4), end from start). A plane along a slide maps onto itself, so a body's side panel
-    beyond a drawer's back, labelled with the drawer in one state (by noise), became a large piece of its
-    mesh, while the other state's views saw the panel there as the base's (40147's and 41083's noisy
-    drawers: 5,221 and 4,788 triangles, 0.17 units from the drawer; 14 base views to 0.1 own). A piece of
-    the part's own is seen as its own, or not at all. points : (n, 3); images : {"start", "end"}:
-    gaussians.StateImages; labels : {"start", "end"}: per view (H, W) int part per pixel, -1 none."""
+def _label_votes(points: np.ndarray, images: dict, labels: dict, part: int, T_part: np.ndarray,
+                 margin: float) -> dict:
+    """{state: (own (n,), base (n,))}: how many views of each state saw the start-world points (n, 3) of a
+    part as surface labelled with the part, and as surface labelled base (0), in the start state where they
+    are and in the end state where the part took them (T_part (4, 4), end from start). Depth within margin
+    of the view's counts as seen. images : {"start", "end"}: gaussians.StateImages; labels : {"start",
+    "end"}: per view (H, W) int part per pixel, -1 none; a state without labels is left out."""
     from .joints import transform_points
     from .moving_parts import pixels
 
-    out = np.zeros(len(points), bool)
+    out = {}
     for name, P in (("start", points), ("end", transform_points(T_part, points))):
         obs, views = images[name], labels.get(name)
         if views is None:
@@ -302,8 +305,30 @@ def _claimed(points: np.ndarray, images: dict, labels: dict, part: int, T_part: 
             seen = ok & (d > 0) & (np.abs(d - z) <= margin)
             own += seen & (lab[r, c] == part)
             base += seen & (lab[r, c] == 0)
-        out |= base > own
+        out[name] = (own, base)
     return out
+
+
+def _claimed(votes: dict) -> np.ndarray:
+    """(n,) bool, from _label_votes: points that more views of a state saw as base surface than as the
+    part's own. A plane along a slide maps onto itself, so a body's side panel beyond a drawer's back,
+    labelled with the drawer in one state (by noise), became a large piece of its mesh, while the other
+    state's views saw the panel there as the base's (40147's and 41083's noisy drawers: 5,221 and 4,788
+    triangles, 0.17 units from the drawer; 14 base views to 0.1 own). A piece of the part's own is seen as
+    its own, or not at all."""
+    return np.logical_or.reduce([base > own for own, base in votes.values()])
+
+
+def _seen_own(votes: dict) -> np.ndarray:
+    """(n,) bool, from _label_votes: points that more views saw as the part's own than as the base's in
+    both states: where they are at the start and where the part's motion took them at the end. Static
+    surface labelled with a part is not where the part's motion takes it, and a piece only one state's
+    labels put on the part rests on those labels alone; the part's own surface is seen with it in both
+    (179's seat: the mechanism under it, 5,642 triangles below a tenth of the seat's largest piece, seen
+    from low cameras in both states but hidden from the end state's view of its place, so not vacated)."""
+    if len(votes) < 2:  # one state's labels only
+        return np.zeros(len(votes["start"][0]), bool)
+    return np.logical_and.reduce([own > base for own, base in votes.values()])
 
 
 def _piece_vertices(n_vertices: int, F: np.ndarray, piece: np.ndarray, pieces, per_piece: int = 200) -> dict:

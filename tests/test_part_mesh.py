@@ -230,6 +230,36 @@ def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
     assert (_dist_to(far, default.vertices) < 1.5 * VOXEL).sum() > 20
 
 
+def test_a_small_piece_seen_with_its_part_in_both_states_is_kept(tmp_path):
+    """A chip riding 3 cm off the blue box's side, which slides 10 cm toward it: the box fills the chip's
+    old place at the end, so the vacated test cannot keep it, but both states saw it labelled with the box
+    where the box's motion has it (179's seat: the mechanism under it). A static chip labelled with the box
+    in both states is not where the box's motion takes it at the end: dropped. Off with own_fraction inf."""
+    M = np.eye(4)
+    M[:3, 3] = (0.1, 0.0, 0.0)
+
+    def scene(motion):
+        rider = trimesh.creation.box((0.05, 0.05, 0.05))
+        rider.apply_translation((0.43, 0.05, 0.3))
+        if motion is not None:
+            rider.apply_transform(motion)
+        still = trimesh.creation.box((0.05, 0.05, 0.05))
+        still.apply_translation((-0.25, -0.35, 0.025))
+        return two_boxes(motion) + [(rider, (40, 60, 200)), (still, (90, 90, 90))]
+
+    cap, start, end, images = _two_states(tmp_path, scene, M)
+    part_of = np.array([0, 1, 1, 1, -1])  # the still chip labelled with the box in both states
+    labels = {"start": [part_of[v.ids] for v in start], "end": [part_of[v.ids] for v in end]}
+    T_se = {0: np.eye(4), 1: np.linalg.inv(M)}
+    rider, still = scene(None)[2][0], scene(None)[3][0]
+    near = lambda box, m: (_dist_to(box, m.vertices) < 1.5 * VOXEL).sum()  # noqa: E731
+    kept = fuse_part_meshes(cap, labels, T_se, VOXEL, state_images=images)[1]
+    assert near(rider, kept) > 20
+    assert near(still, kept) == 0
+    off = fuse_part_meshes(cap, labels, T_se, VOXEL, PartMeshConfig(own_fraction=np.inf), state_images=images)[1]
+    assert near(rider, off) == 0  # not vacated: the box's end place covers it
+
+
 @pytest.mark.parametrize("wrong_state", ["end", "start"])
 def test_a_large_piece_the_other_state_saw_as_the_base_is_dropped(tmp_path, wrong_state):
     """A static panel along the blue box's slide, labelled with the box in one state, maps onto itself
