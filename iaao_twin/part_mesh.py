@@ -17,14 +17,18 @@ the part's motion took them to (`_vacated`): most of its small pieces were stati
 (patches of a cabinet's bottom panel that a door's turn about a vertical axis maps onto itself, panels
 inside a body seen past an open door), which the end state sees where it was or not at all, or surface
 only end views carried back on a wrong end label, but some were the part's own (an oven door's window,
-recessed from its frame). Of those, one farther than `isolated_voxels` from every other piece of its part
-is dropped all the same (`_isolated`). A piece of `keep_fraction` or more other than the part's largest is
-dropped when the views of either state saw its place as the base's (`_claimed`). Measured on the 17
-PartNet-Mobility captures: keeping the base's pieces took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14,
-CD-m unchanged; keeping every piece of the moving parts too made CD-m 5.9 (40147's door 0.11 -> 39);
-keeping the vacated ones took CD-m 3.48 -> 2.35 (101773's door 3.14 -> 0.35, 12085's drawer 35.2 ->
-22.4). Fusing all 64 views instead of 32 helped CD-m (2.94) but moved 45940's door 3 mm up, and its hulls
-jammed on the open drawer above it (verify's sweep failed): not done.
+recessed from its frame). A small piece is kept too when both states' views saw it labelled with the part,
+where the part's motion has it in each (`_seen_own`): the mechanism under 179's seat, seen from low cameras
+in both states, whose place the end state could not see into. Of those, one farther than
+`isolated_voxels` from every other piece of its part is dropped all the same (`_isolated`). A piece of
+`keep_fraction` or more other than the part's largest is dropped when the views of either state saw its
+place as the base's (`_claimed`). Measured on the 17 PartNet-Mobility captures: keeping the base's pieces
+took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping every piece of the moving parts
+too made CD-m 5.9 (40147's door 0.11 -> 39); keeping the vacated ones took CD-m 3.48 -> 2.35 (101773's door
+3.14 -> 0.35, 12085's drawer 35.2 -> 22.4); those seen with their part in both states, 1.37 -> 0.84 (179's
+seat 5.84 -> 2.15, 12085's drawer 8.90 -> 5.29). Fusing all 64 views instead of 32 helped CD-m (2.94) but
+moved 45940's door 3 mm up, and its hulls jammed on the open drawer above it (verify's sweep failed): not
+done.
 
 Speed: views are integrated on a strided grid of about `work_size` pixels and at most `max_views` views
 per state (evenly spaced) are used.
