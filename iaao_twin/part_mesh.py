@@ -73,7 +73,8 @@ class PartMeshConfig:
     vacated_fraction: float = 0.5  # with state_images: a moving part's smaller piece is kept when this
     # fraction of its triangles' corners were vacated (see fuse_part_meshes, _vacated)
     vacated_margin_voxels: float = 2.0  # depth tolerance of that test and of the claimed test below
-    isolated_voxels: float = 50.0  # a moving part's smaller piece this far from all its other pieces is dropped
+    isolated_voxels: float = 50.0  # a moving part's smaller piece is dropped when no chain of its pieces, each
+    # this near the next, joins it to the largest (see _isolated)
     claimed_fraction: float = 0.5  # with state_images: a moving part's piece of keep_fraction or more, other
     # than its largest, is dropped when this fraction of its vertices were seen as the base's (see _claimed)
     own_fraction: float = 0.5  # with state_images: a moving part's smaller piece is kept when this fraction of
@@ -349,29 +350,32 @@ def _piece_vertices(n_vertices: int, F: np.ndarray, piece: np.ndarray, pieces, p
 
 def _isolated(V: np.ndarray, F: np.ndarray, piece: np.ndarray, kept: np.ndarray, small: np.ndarray,
               radius: float, per_piece: int = 200) -> np.ndarray:
-    """(k,) bool: the pieces flagged in `small` (k,) with no vertex of another kept piece within radius of
-    theirs. V (n, 3) vertices, F (m, 3) triangles, piece (m,) piece per triangle, kept (k,) bool.
+    """(k,) bool: the pieces flagged in `small` (k,) that no chain of kept pieces (kept (k,) bool), each
+    within radius of the next, joins to the largest kept piece. V (n, 3) vertices, F (m, 3) triangles,
+    piece (m,) piece per triangle.
 
     A rigid part's surface is one body: a small piece far from all the rest was not seen with it (41083's
     noisy drawer kept a piece of 27 triangles 1.1 units from the drawer, 96 % of its CD-m; 12428's slider
     one 0.45 units off), while a surface seen in fragments (a wire rack, a door seen in pieces) has its
-    pieces near each other. Each piece is taken as at most per_piece of its vertices (evenly picked)."""
+    pieces near each other. Two stray pieces side by side do not hold each other: they must reach the
+    part (40147's noisy drawer, pieces of 98 and 23 triangles 0.75 units below it, 4 voxels apart). Each
+    piece is taken as at most per_piece of its vertices (evenly picked)."""
     from scipy.spatial import cKDTree
 
-    pts, owner = [], []
-    for p, idx in _piece_vertices(len(V), F, piece, np.flatnonzero(kept), per_piece).items():
-        pts.append(V[idx])
-        owner.append(np.full(len(idx), p))
-    X, own = np.concatenate(pts), np.concatenate(owner)
+    ids = np.flatnonzero(kept)
     out = np.zeros(len(kept), bool)
-    if len(np.unique(own)) < 2:
+    if len(ids) < 2:
         return out
-    tree = cKDTree(X)
-    k = min(per_piece + 1, len(X))  # a piece has at most per_piece points: one neighbour here is another's
-    for p in np.flatnonzero(small):
-        d, j = tree.query(X[own == p], k=k, distance_upper_bound=radius)
-        near = np.isfinite(d) & (own[np.minimum(j, len(X) - 1)] != p)
-        out[p] = not near.any()
+    pts = _piece_vertices(len(V), F, piece, ids, per_piece)
+    reached = {int(ids[np.argmax(np.bincount(piece)[ids])])}
+    grown = True
+    while grown:  # add every piece within radius of those reached, until none is
+        tree = cKDTree(np.concatenate([V[pts[p]] for p in reached]))
+        new = {int(p) for p in ids if p not in reached
+               and np.isfinite(tree.query(V[pts[p]], distance_upper_bound=radius)[0]).any()}
+        reached |= new
+        grown = bool(new)
+    out[small] = [p not in reached for p in np.flatnonzero(small)]
     return out
 
 

@@ -200,15 +200,16 @@ def test_a_moving_part_keeps_the_small_pieces_it_vacated(tmp_path):
 
 
 def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
-    """Of two small pieces that ride with the blue box and pass the vacated test, the one 3 cm off its side
-    is kept and the one 37 cm away (over isolated_voxels, 30 here, from every other piece of the part) is
-    dropped: a rigid part is one body, and such a stray piece is static surface or noise labelled with it."""
+    """Of the small pieces that ride with the blue box and pass the vacated test, the one 3 cm off its side
+    is kept and the two 37 cm away (over isolated_voxels, 30 here, from the part), 8 cm from each other, are
+    dropped: a rigid part is one body, and such stray pieces are static surface or noise labelled with it;
+    side by side they do not hold each other."""
     M = np.eye(4)
     M[:3, 3] = (0.0, 0.35, 0.0)
 
     def scene(motion):
         out = two_boxes(motion)
-        for centre in ((0.43, 0.05, 0.3), (0.25, -0.55, 0.025)):
+        for centre in ((0.43, 0.05, 0.3), (0.25, -0.55, 0.025), (0.38, -0.55, 0.025)):
             rider = trimesh.creation.box((0.05, 0.05, 0.05))
             rider.apply_translation(centre)
             if motion is not None:
@@ -217,17 +218,18 @@ def test_a_vacated_piece_far_from_the_rest_of_its_part_is_dropped(tmp_path):
         return out
 
     cap, start, end, images = _two_states(tmp_path, scene, M)
-    part_of = np.array([0, 1, 1, 1, -1])
+    part_of = np.array([0, 1, 1, 1, 1, -1])
     labels = {"start": [part_of[v.ids] for v in start], "end": [part_of[v.ids] for v in end]}
     T_se = {0: np.eye(4), 1: np.linalg.inv(M)}
-    near, far = scene(None)[2][0], scene(None)[3][0]
+    near, far, far2 = (scene(None)[i][0] for i in (2, 3, 4))
+    on = lambda box, m: (_dist_to(box, m.vertices) < 1.5 * VOXEL).sum()  # noqa: E731
     kept = fuse_part_meshes(cap, labels, T_se, VOXEL, PartMeshConfig(isolated_voxels=30), state_images=images)[1]
-    assert (_dist_to(near, kept.vertices) < 1.5 * VOXEL).sum() > 20
-    assert not (_dist_to(far, kept.vertices) < 1.5 * VOXEL).any()
+    assert on(near, kept) > 20
+    assert on(far, kept) == 0 and on(far2, kept) == 0
     every = fuse_part_meshes(cap, labels, T_se, VOXEL, PartMeshConfig(isolated_voxels=np.inf), state_images=images)[1]
-    assert (_dist_to(far, every.vertices) < 1.5 * VOXEL).sum() > 20  # the vacated test alone keeps it
+    assert on(far, every) > 20 and on(far2, every) > 20  # the vacated test alone keeps them
     default = fuse_part_meshes(cap, labels, T_se, VOXEL, state_images=images)[1]  # 50 voxels: 37 is near enough
-    assert (_dist_to(far, default.vertices) < 1.5 * VOXEL).sum() > 20
+    assert on(far, default) > 20 and on(far2, default) > 20
 
 
 def test_a_small_piece_seen_with_its_part_in_both_states_is_kept(tmp_path):
