@@ -19,8 +19,9 @@ inside a body seen past an open door), which the end state sees where it was or 
 only end views carried back on a wrong end label, but some were the part's own (an oven door's window,
 recessed from its frame). A small piece is kept too when both states' views saw it labelled with the part,
 where the part's motion has it in each (`_seen_own`): the mechanism under 179's seat, seen from low cameras
-in both states, whose place the end state could not see into. Of those, one farther than
-`isolated_voxels` from every other piece of its part is dropped all the same (`_isolated`). A piece of
+in both states, whose place the end state could not see into. Of those, one that no chain of the part's
+kept pieces, each within `isolated_voxels` of the next, joins to its largest is dropped all the same
+(`_isolated`). A piece of
 `keep_fraction` or more other than the part's largest is dropped when the views of either state saw its
 place as the base's (`_claimed`). Measured on the 17 PartNet-Mobility captures: keeping the base's pieces
 took the mean CD-s 4.00 -> 3.52, CD-w 3.72 -> 3.14, CD-m unchanged; keeping every piece of the moving parts
@@ -367,14 +368,13 @@ def _isolated(V: np.ndarray, F: np.ndarray, piece: np.ndarray, kept: np.ndarray,
     if len(ids) < 2:
         return out
     pts = _piece_vertices(len(V), F, piece, ids, per_piece)
-    reached = {int(ids[np.argmax(np.bincount(piece)[ids])])}
-    grown = True
-    while grown:  # add every piece within radius of those reached, until none is
-        tree = cKDTree(np.concatenate([V[pts[p]] for p in reached]))
-        new = {int(p) for p in ids if p not in reached
-               and np.isfinite(tree.query(V[pts[p]], distance_upper_bound=radius)[0]).any()}
-        reached |= new
-        grown = bool(new)
+    frontier = {int(ids[np.argmax(np.bincount(piece)[ids])])}
+    reached = set(frontier)
+    while frontier:  # the pieces within radius of those reached last round, until none is
+        tree = cKDTree(np.concatenate([V[pts[p]] for p in frontier]))
+        frontier = {int(p) for p in ids if p not in reached
+                    and np.isfinite(tree.query(V[pts[p]], distance_upper_bound=radius)[0]).any()}
+        reached |= frontier
     out[small] = [p not in reached for p in np.flatnonzero(small)]
     return out
 
