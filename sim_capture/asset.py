@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
+
 from iaao_twin.errors import UserError
+from .drawn_surface import load_drawn
 
 URDF_NAME = "mobility.urdf"
 MOVABLE_TYPES = ("revolute", "prismatic", "continuous")
@@ -216,6 +218,9 @@ def visual_mesh(v: Visual) -> trimesh.Trimesh:
     """The visual's triangle mesh in its LINK frame."""
     if v.kind == "mesh":
         verts, faces = _load_mesh_file(str(v.filename))
+        drawn = load_drawn(str(v.filename))  # a cut-out texture: only its drawn texels (drawn_surface)
+        if drawn is not None:
+            verts, faces = drawn
         m = trimesh.Trimesh(verts * v.scale, faces, process=False)
     elif v.kind == "box":
         m = trimesh.creation.box(extents=v.size)
