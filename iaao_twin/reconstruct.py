@@ -922,7 +922,9 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     base_pts, base_nrm, base_col = _part_points(data, lab_s, lab_e, 0, T_se[0])
     base_rgb = (255 * base_col).round().astype(np.uint8)
     base_views = [(data["start"].images, np.eye(4)), (data["end"].images, np.linalg.inv(T_se[0]))]
-    _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, T_se, voxel, names, joints, notes, up=up)
+    base_state = np.repeat([0, 1], [int(np.sum(lab_s == 0)), int(np.sum(lab_e == 0))])  # as _part_points
+    _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, base_state, T_se, voxel, names, joints, notes,
+                     up=up)
     _line_cavities(meshes, data, lab_s, lab_e, T_se, base_pts, base_rgb, base_views, voxel, names, joints, notes,
                    up=up)
     if close_bottom and 0 in meshes:
@@ -960,16 +962,17 @@ def _slides(joints, names, meshes):
                 yield j, k
 
 
-def _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, T_se, voxel, names, joints, notes,
+def _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, base_state, T_se, voxel, names, joints, notes,
                      up=None) -> None:
     """Add to each sliding part's mesh the walls it hid inside the body (slide_walls), in place; base_pts /
-    base_nrm (n, 3): the base's points and normals of both states, start world; up: the world's up with
-    gravity (a horizontal slide's floor), else None."""
+    base_nrm (n, 3): the base's points and normals of both states, start world; base_state (n,): 0 start,
+    1 end; up: the world's up with gravity (a horizontal slide's floor), else None."""
     for j, k in _slides(joints, names, meshes):
         views = [slide_walls.StateView(data["start"].images, pixel_labels["start"], np.eye(4), 0.0),
                  slide_walls.StateView(data["end"].images, pixel_labels["end"], np.linalg.inv(T_se[k]),
                                        j.value_end - j.value_start)]
-        sw = slide_walls.slide_walls(meshes[k], k, j.direction, base_pts, base_nrm, views, voxel, up=up)
+        sw = slide_walls.slide_walls(meshes[k], k, j.direction, base_pts, base_nrm, views, voxel, up=up,
+                                     base_state=base_state)
         if sw is None:
             continue
         import trimesh

@@ -13,7 +13,12 @@ the part's own (behind a drawer's back, seen from above, the part covers itself)
 column is marched backwards, a voxel at a time, and stops where
 - a view of either state saw through the place (the column placed as the part was in that state);
 - a base surface across the slide lies there with the part at its most closed: it cannot pass through
-  the body (the inside of the body's back panel, a lid's pot);
+  the body (the inside of the body's back panel, a lid's pot). A base surface that only one state saw
+  (no base point of the other state near it) stops nothing: it may be the part's own, labelled base (20411
+  with depth noise: the open drawer's back, seen from above and labelled base, stopped the columns of one
+  side wall 19 cm short, CD-m 3.76; 1.67 without it, the walls running on to the body's back; stopping
+  a column only where such a surface stood in its state gave 0.79, but 12085's rack, whose noisy wires
+  behind the seen ends are labelled base, then stopped after 8 voxels, CD-m 7.8 -> 13.2);
 - one of the part's own panels across the slide is there (its back, seen from above).
 The walls end together: at the part's own rearmost panel across them when it lies behind their seen ends,
 else at the median of the columns' ends; a panel over the hull of the continued cells closes them there
@@ -69,6 +74,7 @@ class SlideWallsConfig:
     samples_per_voxel_area: float = 4.0  # surface samples of the part per voxel area (its cross-section)
     horizontal_cos: float = 0.3  # with `up`: a slide this close to horizontal gets a floor under its walls
     rising_cos: float = 0.9  # with `up`: a part sticking out this close to up rises out of the body's top
+    static_radius_voxels: float = 2.0  # a base point with one of another state's this close was seen static
     min_back_share: float = 0.1  # the part's own back: a panel holding this share of its surface across the slide
 
 
@@ -91,7 +97,8 @@ class SlideWalls:
 
 def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray, base_normals: np.ndarray,
                 views: list[StateView], voxel: float, config: SlideWallsConfig | None = None,
-                seed: int = 0, up: np.ndarray | None = None) -> SlideWalls | None:
+                seed: int = 0, up: np.ndarray | None = None,
+                base_state: np.ndarray | None = None) -> SlideWalls | None:
     """The hidden continuation of a sliding part's walls, or None when nothing was hidden behind it.
 
     mesh : trimesh.Trimesh, part `part`'s TSDF mesh in the start world (the base is part 0).
@@ -102,6 +109,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     up : (3,) the world's up (gravity known), or None. A part sliding horizontally then also gets a floor
         under its walls, where no view saw through, and one rising out of the body's top gets nothing (see
         the module docstring).
+    base_state : (n,) int, the index in `views` of the state each base point was seen in; None: every base
+        point counts as seen in all states. Only base surfaces seen static stop a column.
     """
     cfg = config or SlideWallsConfig()
     d = np.asarray(direction, dtype=np.float64)
@@ -140,6 +149,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     if max_steps < cfg.min_length_voxels:
         return None
     facing = np.abs(Bn @ out) >= cfg.stop_cos
+    if base_state is not None:
+        facing &= _seen_static(B, np.asarray(base_state), cfg.static_radius_voxels * voxel)
     stop_tree = cKDTree(B[facing]) if facing.any() else None
     across = np.abs(mesh.face_normals[face] @ out) >= cfg.stop_cos  # the part's own panels across the slide
     own_tree = cKDTree(X[across]) if across.any() else None
@@ -242,6 +253,17 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     return SlideWalls(mesh=walls, length=float(np.median(wall_steps[wall_steps > 0]) * voxel)
                       if wall_steps.any() else 0.0, n_columns=int(np.count_nonzero(wall_steps)),
                       n_floor=int(np.count_nonzero(f_steps)))
+
+
+def _seen_static(B: np.ndarray, state: np.ndarray, radius: float) -> np.ndarray:
+    """(n,) bool: base points B (n, 3), seen in states `state` (n,), that another state's base points come
+    within `radius` of (every point when only one state is given)."""
+    static = np.ones(len(B), bool)
+    for k in np.unique(state):
+        own, other = state == k, state != k
+        if other.any():
+            static[own] = np.isfinite(cKDTree(B[other]).query(B[own], distance_upper_bound=radius)[0])
+    return static
 
 
 def _vanished(ends: np.ndarray, behind: np.ndarray, part: int, view: StateView, margin: float) -> np.ndarray:

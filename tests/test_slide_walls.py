@@ -9,7 +9,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from iaao_twin.gaussians import StateImages
-from iaao_twin.slide_walls import StateView, slide_walls
+from iaao_twin.slide_walls import SlideWallsConfig, StateView, slide_walls
 from test_export_fixtures import box_between
 from test_masks import render, ring_poses, write_capture
 
@@ -97,6 +97,25 @@ def test_a_drawers_hidden_walls_are_continued_to_its_back(tmp_path):
     # the continuation stays inside the drawer's cross-section (its front is 0.4 wide, 0.27 high)
     assert np.all(np.abs(sw.mesh.vertices[:, 1]) < 0.2 + 1.5 * VOXEL)
     assert np.all((sw.mesh.vertices[:, 2] > 0.01 - 1.5 * VOXEL) & (sw.mesh.vertices[:, 2] < 0.28 + 1.5 * VOXEL))
+
+
+def test_a_base_panel_seen_in_one_state_only_does_not_stop_the_walls(tmp_path):
+    # the drawer's back labelled base in the end state (it is open 8 cm there: the back at x = -0.02): as a
+    # static panel it would stop the walls at -0.02 with the drawer closed; seen in that state only, it
+    # stops nothing, and the walls run to the drawer's own back (-0.1), seen from above
+    body, drawer = _cabinet()
+    seen, bp, bn, views = _drawer_open_8cm(tmp_path, body, drawer)
+    panel = box_between((-0.03, -0.185, 0.03), (-0.02, 0.185, 0.265))  # across the drawer's section
+    back, bf = _samples([panel], 4000)
+    B, Bn = np.concatenate([bp, bp, back]), np.concatenate([bn, bn, panel.face_normals[bf]])
+    state = np.repeat([0, 1, 1], [len(bp), len(bp), len(back)])  # the body seen in both states
+    # the fixture's gaps are 1 cm: a panel 1 cm from the body's floor is not the body's at half a voxel
+    cfg = SlideWallsConfig(static_radius_voxels=0.5)
+    as_static = slide_walls(seen, 1, np.array([1.0, 0, 0]), B, Bn, views, VOXEL, config=cfg)
+    assert as_static is not None and as_static.mesh.vertices[:, 0].min() > -0.05
+    sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), B, Bn, views, VOXEL, config=cfg, base_state=state)
+    assert sw is not None
+    assert -0.1 - 2 * VOXEL < sw.mesh.vertices[:, 0].min() < -0.08
 
 
 def test_a_covered_drawer_gets_a_floor_under_its_walls_with_gravity(tmp_path):
