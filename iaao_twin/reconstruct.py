@@ -919,10 +919,9 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
                                         state_images={name: d.images for name, d in data.items()})
     up = np.array([0.0, 0.0, 1.0]) if close_bottom else None
     # the base's points of both states and the views of its places, for the slide walls, cavities and cap
-    base_pts, base_nrm, base_col = _part_points(data, lab_s, lab_e, 0, T_se[0])
+    base_pts, base_nrm, base_col, base_state = _part_points(data, lab_s, lab_e, 0, T_se[0])
     base_rgb = (255 * base_col).round().astype(np.uint8)
     base_views = [(data["start"].images, np.eye(4)), (data["end"].images, np.linalg.inv(T_se[0]))]
-    base_state = np.repeat([0, 1], [int(np.sum(lab_s == 0)), int(np.sum(lab_e == 0))])  # as _part_points
     _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, base_state, T_se, voxel, names, joints, notes,
                      up=up)
     _line_cavities(meshes, data, lab_s, lab_e, T_se, base_pts, base_rgb, base_views, voxel, names, joints, notes,
@@ -1008,12 +1007,13 @@ def _line_cavities(meshes, data, lab_s, lab_e, T_se, base_pts, base_rgb, base_vi
 
 def _part_points(data, lab_s, lab_e, k, T_se):
     """Part k's Gaussians of both states in the start world (end ones carried back by T_se (4, 4)):
-    points (n, 3), normals (n, 3), colours (n, 3) in [0, 1]."""
+    points (n, 3), normals (n, 3), colours (n, 3) in [0, 1], and the state each came from (n,): 0 start, 1 end."""
     S, E = data["start"].g, data["end"].g
     pts = np.concatenate([S.points[lab_s == k], transform_points(T_se, E.points[lab_e == k])])
     nrm = np.concatenate([S.normals[lab_s == k], E.normals[lab_e == k] @ T_se[:3, :3].T])
     col = np.concatenate([S.colors[lab_s == k], E.colors[lab_e == k]])
-    return pts, nrm, col
+    state = np.repeat([0, 1], [int(np.sum(lab_s == k)), int(np.sum(lab_e == k))])
+    return pts, nrm, col, state
 
 
 def _poisson_mesh(data, lab_s, lab_e, k, T_se, voxel):
@@ -1021,7 +1021,7 @@ def _poisson_mesh(data, lab_s, lab_e, k, T_se, voxel):
     import open3d as o3d
     import trimesh
 
-    pts, nrm, col = _part_points(data, lab_s, lab_e, k, T_se)
+    pts, nrm, col, _ = _part_points(data, lab_s, lab_e, k, T_se)
     pc = global_align.to_o3d(pts, nrm)
     pc.colors = o3d.utility.Vector3dVector(col)
     mesh, dens = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pc, depth=8)

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-
 from iaao_twin.errors import UserError
+
 from .drawn_surface import load_drawn
 
 URDF_NAME = "mobility.urdf"
@@ -217,10 +217,10 @@ def _load_mesh_file(path: str) -> tuple[np.ndarray, np.ndarray]:
 def visual_mesh(v: Visual) -> trimesh.Trimesh:
     """The visual's triangle mesh in its LINK frame."""
     if v.kind == "mesh":
-        verts, faces = _load_mesh_file(str(v.filename))
-        drawn = load_drawn(str(v.filename))  # a cut-out texture: only its drawn texels (drawn_surface)
-        if drawn is not None:
-            verts, faces = drawn
+        # a cut-out texture: only its drawn texels (drawn_surface); else the file's geometry, whose loader
+        # also reports an unreadable file
+        drawn = load_drawn(str(v.filename))
+        verts, faces = drawn if drawn is not None else _load_mesh_file(str(v.filename))
         m = trimesh.Trimesh(verts * v.scale, faces, process=False)
     elif v.kind == "box":
         m = trimesh.creation.box(extents=v.size)

@@ -2,8 +2,8 @@
 
 Some PartNet-Mobility parts are drawn with a cut-out texture: 12085's dishwasher racks are a few large
 quads per wall whose texture is 81 % transparent, and SAPIEN draws only the wires (alpha test). Ground truth
-that kept the whole quads counted 10 square units of surface that no camera can see and no reconstruction
-can hold (12085's rack: 17.7 square units of mesh, 2.7 of them drawn). The GT meshes hold what is drawn:
+that kept the whole quads counted 8.6 square units of surface that no camera can see and no reconstruction
+can hold (12085's racks: 9.9 square units of quads, 1.3 of them drawn). The GT meshes hold what is drawn:
 each textured face with a texture that has transparent texels is replaced by the runs of its texels that are
 drawn (alpha >= ALPHA_CUT), as flat quads in the face's plane; every other face is kept as it is.
 """
@@ -65,11 +65,16 @@ def _has_alpha_texture(obj: Path) -> bool:
                     img = mtl.parent / parts[-1]
                     if img.is_file():
                         with Image.open(img) as im:
-                            if im.mode in ("RGBA", "LA", "PA") or "transparency" in im.info:
+                            if _has_alpha_channel(im):
                                 return True
     except (OSError, IndexError):
         return False
     return False
+
+
+def _has_alpha_channel(image) -> bool:
+    """Whether a PIL image carries transparency (an alpha channel or a transparent palette entry)."""
+    return image.mode in ("RGBA", "LA", "PA") or "transparency" in image.info
 
 
 def _cut_alpha(mesh) -> np.ndarray | None:
@@ -78,7 +83,7 @@ def _cut_alpha(mesh) -> np.ndarray | None:
     image = getattr(getattr(visual, "material", None), "image", None)
     if image is None or getattr(visual, "uv", None) is None or len(visual.uv) != len(mesh.vertices):
         return None
-    if image.mode not in ("RGBA", "LA", "PA") and "transparency" not in image.info:
+    if not _has_alpha_channel(image):
         return None
     alpha = np.asarray(image.convert("RGBA"))[..., 3]
     return alpha if (alpha < ALPHA_CUT).any() else None
