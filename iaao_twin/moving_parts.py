@@ -421,10 +421,15 @@ def reassign(parts: list[MovingPart], ps, ns, moved_s, qe, ne, moved_e, voxel: f
     return parts
 
 
+def same_motion(T: np.ndarray, M: np.ndarray, pts: np.ndarray, tol: float) -> bool:
+    """Whether the (4, 4) motions T and M move the (n, 3) pts to within tol (RMS) of each other."""
+    diff = transform_points(T, pts) - transform_points(M, pts)
+    return bool(np.sqrt(np.mean(np.sum(diff ** 2, 1))) < tol)
+
+
 def _same_motion(parts: list[MovingPart], T: np.ndarray, pts: np.ndarray, tol: float) -> int | None:
     """Index of a found part whose motion moves (n, 3) pts to within tol (RMS) of where T does, else None."""
     for k, p in enumerate(parts):
-        diff = transform_points(T, pts) - transform_points(p.T, pts)
-        if np.sqrt(np.mean(np.sum(diff ** 2, 1))) < tol:
+        if same_motion(T, p.T, pts, tol):
             return k
     return None

@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from . import gaussians as gs
 from . import (axis_snap, global_align, ground_cap, hinge_flip, hinge_search, hinge_valley, joint_fit,
                kinematic_tree, moving_parts, neighbours, part_labels, part_mesh, part_motion, slide_cavity,
-               slide_walls, summary_plot)
+               slide_walls, small_parts, summary_plot)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -49,6 +49,9 @@ class ReconstructConfig:
     min_part_fraction: float = field(default=0.004, metadata={
         "help": "smallest moving part, as a fraction of the object's points"})
     max_parts: int = field(default=12, metadata={"help": "most moving parts to look for"})
+    small_parts: bool = field(default=True, metadata={
+        "help": "after the labels, look among the base's points for small parts that turn and move their points "
+                "by about a voxel (a chair's casters; see small_parts.py)"})
     changed_share: float = field(default=0.02, metadata={
         "help": "when no part is found, a note says so if this share of the points changed all the same"})
     min_confidence: float = field(default=0.5, metadata={
@@ -83,7 +86,7 @@ class ReconstructResult:
 
 
 STAGES = ("load", "gaussians", "global_align", "moving_parts", "part_motion", "part_labels", "refine_motion",
-          "kinematic_tree", "joint_fit", "part_mesh", "write")
+          "small_parts", "kinematic_tree", "joint_fit", "part_mesh", "write")
 
 
 class _Timer:
@@ -269,6 +272,20 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                 notes.append(f"part_{k}: 2D-3D refinement loss {r.loss_before:.4f} -> {r.loss_after:.4f} "
                              f"({'kept' if r.accepted else 'rejected'})")
         _rejoin_pieces(rescanned, motions, found, lab_s, lab_e, S, tree_q, Qn, voxel, notes)
+    with timer("small_parts"):
+        if cfg.small_parts:
+            small = small_parts.find_small_parts(S.points, S.normals, lab_s == 0, Q, Qn, lab_e == 0,
+                                                 data["start"].images, data["end"].images, G, voxel, motions,
+                                                 gravity=cfg.gravity)
+            for sp in small:
+                found.append(sp.as_moving_part())
+                motions.append(sp.T)
+                lab_s[sp.idx_start] = len(motions) - 1
+                lab_e[sp.idx_end] = len(motions) - 1
+                notes.append(f"part_{len(motions) - 1}: a small part ({len(sp.idx_start)} start points) found "
+                             f"among the base's points, turning {rotation_angle_deg(sp.T):.1f} deg; it puts "
+                             f"{sp.share:.2f} of its neighbourhood on the other state's surface, staying put "
+                             f"{sp.share_still:.2f} (see small_parts)")
     with timer("hinge_flip"):
         for k in range(1, len(motions)):
             sel = lab_s == k

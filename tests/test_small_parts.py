@@ -1,0 +1,70 @@
+"""Small parts: an L-shaped handle on a plinth that swivels 60 degrees about a vertical stem, moving its
+points by one or two voxels, is found among the base's points with its turn; the same scene unmoved, or
+with the handle turned by less than min_turn_deg, gives no part."""
+
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from iaao_twin.gaussians import StateImages
+from iaao_twin.joints import rotation_angle_deg, transform_points
+from iaao_twin.part_motion import rotation_about
+from iaao_twin.small_parts import find_small_parts
+from test_export_fixtures import box_between, surface_samples
+from test_masks import render, ring_poses
+
+W = H = 160
+K = np.array([[150.0, 0, W / 2], [0, 150.0, H / 2], [0, 0, 1]])
+VOXEL = 0.008
+STEM = np.array([0.02, 0.0, 0.1])  # the handle swivels about the vertical through this point
+
+
+def _handle() -> trimesh.Trimesh:
+    bar = box_between((-0.01, -0.012, 0.10), (0.045, 0.012, 0.13))
+    foot = box_between((0.025, -0.012, 0.13), (0.045, 0.04, 0.16))
+    return trimesh.util.concatenate([bar, foot])
+
+
+def _state(meshes, n_per_m2: float = 40000.0):
+    """Points and normals (n_per_m2 surface samples per square unit) and 16 views of the meshes."""
+    n = int(n_per_m2 * sum(m.area for m in meshes))
+    P, Pn = surface_samples(meshes, n)
+    views = [render([(m, (150, 150, 150)) for m in meshes], T, K, W, H)
+             for T in ring_poses(16, 1.2, 0.9, target=(0, 0, 0.08))]
+    obs = StateImages(depth_m=np.stack([v.depth_m for v in views]), mask=np.stack([v.ids >= 0 for v in views]),
+                      rgb=np.stack([v.rgb for v in views]), K_cv=K,
+                      T_world_cam_gl=np.stack([v.T_world_cam_gl for v in views]))
+    return P, Pn, obs
+
+
+def _find(turn_deg: float):
+    plinth = box_between((-0.4, -0.4, 0.0), (0.4, 0.4, 0.1))
+    handle = _handle()
+    turned = handle.copy().apply_transform(rotation_about(np.array([0.0, 0.0, 1.0]), STEM, np.radians(turn_deg)))
+    P, Pn, start = _state([plinth, handle])
+    Q, Qn, end = _state([plinth, turned])
+    parts = find_small_parts(P, Pn, np.ones(len(P), bool), Q, Qn, np.ones(len(Q), bool), start, end, np.eye(4),
+                             VOXEL, [np.eye(4)])
+    return parts, P, handle
+
+
+def test_a_handle_swivelling_by_a_voxel_or_two_is_a_small_part():
+    parts, P, handle = _find(60.0)
+    assert len(parts) == 1
+    p = parts[0]
+    assert abs(rotation_angle_deg(p.T) - 60.0) < 2.0
+    R = p.T[:3, :3]
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    assert abs(axis[2]) / np.linalg.norm(axis) > np.cos(np.radians(1.0))  # refitted about the vertical
+    # the stem stays where it is
+    assert np.linalg.norm(transform_points(p.T, STEM[None])[0] - STEM) < VOXEL
+    # its points are the handle's (the plinth's top around it may come along)
+    d = np.abs(trimesh.proximity.signed_distance(handle, P[p.idx_start]))
+    assert np.mean(d < 1.5 * VOXEL) > 0.6
+    assert p.share - p.share_still > 0.2
+
+
+def test_nothing_turned_or_too_little_turned_is_no_part():
+    assert _find(0.0)[0] == []
+    assert _find(3.0)[0] == []
