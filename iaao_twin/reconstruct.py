@@ -932,8 +932,8 @@ def _write_meshes(tmp: Path, cap: Capture, data: dict[str, StateData], lab_s, la
     (tmp / "parts").mkdir()
     T_se = {k: np.linalg.inv(motions[k]) @ G for k in range(len(motions))}
     pixel_labels = {"start": _pixel_labels(data["start"], lab_s), "end": _pixel_labels(data["end"], lab_e)}
-    meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel,
-                                        state_images={name: d.images for name, d in data.items()})
+    images = {name: d.images for name, d in data.items()}  # the depth as smoothed for the Gaussians
+    meshes = part_mesh.fuse_part_meshes(cap, pixel_labels, T_se, voxel, images=images, state_images=images)
     up = np.array([0.0, 0.0, 1.0]) if close_bottom else None
     # the base's points of both states and the views of its places, for the slide walls, cavities and cap
     base_pts, base_nrm, base_col, base_state = _part_points(data, lab_s, lab_e, 0, T_se[0])

@@ -362,3 +362,28 @@ def test_simplify_keeps_an_open_sheets_border():
     B0, B = _border_vertices(V, F), _border_vertices(V2, F2)
     assert len(B) == len(B0) == 4 * (n - 1)  # every border vertex kept, none moved
     assert cKDTree(B0).query(B)[0].max() == 0
+
+
+def test_the_depth_as_smoothed_fuses_closer_to_the_surface_than_the_raw_noisy_depth(tmp_path):
+    # reconstruct fuses the depth as the Gaussians stage smoothed it (images=); the files hold the raw depth
+    from iaao_twin.gaussians import backproject_state
+    from sim_capture.depth_noise import apply_depth_noise
+
+    K = np.array([[300.0, 0, 64], [0, 300.0, 64], [0, 0, 1]])
+    box = _box()
+    rng = np.random.default_rng(0)
+    views = []
+    for T in ring_poses(8):
+        v = render([(box, (180, 120, 60))], T, K_cv=K, w=128, h=128)
+        u = (np.arange(128) + 0.5 - 64) / 300.0
+        pts = np.stack(np.broadcast_arrays(u[None, :] * v.depth_m, u[:, None] * v.depth_m, v.depth_m), -1)
+        v.depth_m = apply_depth_noise(v.depth_m, pts, 5.0, rng)  # the capture's sensor model, 18 mm at 1.9 m
+        views.append(v)
+    cap = load_capture(write_capture(tmp_path, views, views, K_cv=K, w=128, h=128))
+    smoothed = {"start": backproject_state(cap.states["start"])[1]}
+    labels = {"start": [v.ids for v in views]}
+    raw = fuse_part_meshes(cap, labels, {}, VOXEL)[0]
+    fused = fuse_part_meshes(cap, labels, {}, VOXEL, images=smoothed, state_images=smoothed)[0]
+    d_raw, d = _dist_to(box, raw.vertices), _dist_to(box, fused.vertices)
+    assert np.mean(d) < 0.7 * np.mean(d_raw) and np.mean(d) < VOXEL / 2
+    assert _covered(fused, _face_samples(box, (0, -1, 0)), 1.5 * VOXEL) > 0.9
