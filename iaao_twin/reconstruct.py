@@ -276,7 +276,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         if cfg.small_parts:
             small = small_parts.find_small_parts(S.points, S.normals, lab_s == 0, Q, Qn, lab_e == 0,
                                                  data["start"].images, data["end"].images, G, voxel, motions,
-                                                 gravity=cfg.gravity)
+                                                 gravity=cfg.gravity, tree_q=tree_q)
             for sp in small:
                 found.append(sp.as_moving_part())
                 motions.append(sp.T)

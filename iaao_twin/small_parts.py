@@ -157,16 +157,16 @@ def _slide(x: np.ndarray) -> np.ndarray:
 def find_small_parts(P: np.ndarray, Pn: np.ndarray, base_s: np.ndarray, Q: np.ndarray, Qn: np.ndarray,
                      base_e: np.ndarray, start_obs: StateImages, end_obs: StateImages, G: np.ndarray,
                      voxel: float, motions: list[np.ndarray], cfg: SmallPartsConfig = SmallPartsConfig(),
-                     gravity: bool = True) -> list[SmallPart]:
+                     gravity: bool = True, tree_q: cKDTree | None = None) -> list[SmallPart]:
     """Small parts among the base points (see the module docstring).
 
     P, Pn (n, 3): start points and normals; Q, Qn (m, 3): the end's, mapped into the start world by G
     (T_start_from_end (4, 4)); base_s (n,) / base_e (m,) bool: the points the labels left on the base.
     motions: the (4, 4) motions found already (the base's identity first): a neighbourhood moving as one
-    of them is a piece of that part, not a new one.
+    of them is a piece of that part, not a new one. tree_q: a KD-tree over Q, if the caller has one.
     """
     tau = cfg.tau_voxels * voxel
-    tree_q, tree_p = cKDTree(Q), cKDTree(P)
+    tree_q, tree_p = tree_q or cKDTree(Q), cKDTree(P)
     size = float(np.linalg.norm(np.ptp(P, axis=0)))
     idx_s = changed_points(P, Pn, np.flatnonzero(base_s), Q, Qn, tree_q, end_obs, np.linalg.inv(G), voxel, cfg)
     idx_e = changed_points(Q, Qn, np.flatnonzero(base_e), P, Pn, tree_p, start_obs, np.eye(4), voxel, cfg)
