@@ -711,14 +711,16 @@ def simplest(explanations: list[Explanation], tie: float = 0.01, points: np.ndar
 
 def _same_parts(a: Explanation, b: Explanation, points: np.ndarray, voxel: float, tol: float = 2.0,
                 per_part: int = 500) -> bool:
-    """Whether explanations a and b, under global alignments turned apart, have as many parts and each part
-    of a moves in the world as one of b's does (its start points (of the (n, 3) `points`) carried within
-    `tol` voxels of each other on average)."""
-    if len(a.parts) != len(b.parts) or (rotation_angle_deg(a.G[:3, :3].T @ b.G[:3, :3]) < 1.0
-                                        and np.linalg.norm(a.G[:3, 3] - b.G[:3, 3]) < tol * voxel):
+    """Whether explanations a and b, under global alignments turned apart, have as many parts, splinters
+    aside (_without_splinters), and each part of a moves in the world as one of b's does (its start points
+    (of the (n, 3) `points`) carried within `tol` voxels of each other on average)."""
+    if rotation_angle_deg(a.G[:3, :3].T @ b.G[:3, :3]) < 1.0 and np.linalg.norm(a.G[:3, 3] - b.G[:3, 3]) < tol * voxel:
         return False
-    left = [np.linalg.inv(b.G) @ p.T for p in b.parts]
-    for p in a.parts:
+    parts_a, parts_b = (_without_splinters(e.parts, points, voxel) for e in (a, b))
+    if len(parts_a) != len(parts_b):
+        return False
+    left = [np.linalg.inv(b.G) @ p.T for p in parts_b]
+    for p in parts_a:
         X = points[p.idx_start[:: max(1, len(p.idx_start) // per_part)]]
         W = np.linalg.inv(a.G) @ p.T
         off = [np.mean(np.linalg.norm(transform_points(W, X) - transform_points(V, X), axis=1)) for V in left]
@@ -726,6 +728,20 @@ def _same_parts(a: Explanation, b: Explanation, points: np.ndarray, voxel: float
             return False
         del left[int(np.argmin(off))]
     return True
+
+
+def _without_splinters(parts: list[moving_parts.MovingPart], points: np.ndarray, voxel: float,
+                       alike_deg: float = 5.0) -> list[moving_parts.MovingPart]:
+    """The parts less the smaller of every two that touch and turn within alike_deg of each other
+    (_turned_alike_pairs): a splinter of the larger, split off with a motion of its own. Under a wrong
+    turn of a symmetric base, points of a part and of the base around it can be paired anew by a second
+    motion close to the part's (179's chair at capture seed 1: under its base turned 72 degrees, 2,467
+    start points, 0.67 of them on the seat by the unturned account, turned 3.9 degrees off the seat
+    around another centre, and explained 0.029 of the points more than the unturned base with the seat
+    alone: the seat came out 72 degrees off)."""
+    drop = {i if len(parts[i].idx_start) < len(parts[j].idx_start) else j
+            for i, j in _turned_alike_pairs(parts, points, voxel, alike_deg=alike_deg)}
+    return [p for k, p in enumerate(parts) if k not in drop]
 
 
 def _change(data: dict[str, StateData], G: np.ndarray, voxel: float, one_sided: float = 0.1,

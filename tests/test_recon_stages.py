@@ -558,6 +558,18 @@ def test_a_symmetric_base_turned_otherwise_with_the_same_parts_loses_to_the_leas
                         0.12, 0.30)
     best = Explanation(np.eye(4), part(T_seat), None, None, 0.10, 0.40)
     assert simplest([fewer, best], points=P, voxel=voxel) == 1
+    # the turned account with a splinter of the seat and the wall below it, turned 4 degrees off the seat
+    # about another centre, is still the same account (seed 1's chair: its 72-degree base won with one)
+    splinter = np.flatnonzero((P[:, 0] > 0.2) & (P[:, 2] > 0.15))
+    T_off = joint_transform("revolute", [0.25, 0, 0], [0, 0, 1], np.deg2rad(109))
+    with_splinter = Explanation(turn, part(turn @ T_seat) + [moving_parts.MovingPart(turn @ T_off, splinter, splinter,
+                                                                                      10)], None, None, 0.09, 0.60)
+    assert simplest([still, with_splinter], points=P, voxel=voxel) == 0
+    # a second part that turns otherwise is more than a splinter: the data term decides
+    T_flap = joint_transform("revolute", [0.25, 0, 0], [0, 0, 1], np.deg2rad(60))
+    flap = moving_parts.MovingPart(turn @ T_flap, splinter, splinter, 10)
+    with_part = Explanation(turn, part(turn @ T_seat) + [flap], None, None, 0.09, 0.60)
+    assert simplest([still, with_part], points=P, voxel=voxel) == 1
 
 
 def test_pieces_of_one_body_turned_alike_join_under_the_motion_that_lands_them():
