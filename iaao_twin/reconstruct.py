@@ -271,7 +271,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                 motions[k] = r.T
                 notes.append(f"part_{k}: 2D-3D refinement loss {r.loss_before:.4f} -> {r.loss_after:.4f} "
                              f"({'kept' if r.accepted else 'rejected'})")
-        _rejoin_pieces(rescanned, motions, found, lab_s, lab_e, S, tree_q, Qn, voxel, notes)
+        _rejoin_pieces(rescanned, motions, found, lab_s, lab_e, S, tree_q, Q, Qn, voxel, notes)
     with timer("small_parts"):
         if cfg.small_parts:
             small = small_parts.find_small_parts(S.points, S.normals, lab_s == 0, Q, Qn, lab_e == 0,
@@ -455,33 +455,45 @@ def _scan_pivot(motions, k: int, P, Pn, Q, Qn, tree_q: cKDTree, voxel: float, no
     return True
 
 
-def _rejoin_pieces(rescanned: list[int], motions, found, lab_s, lab_e, S, tree_q: cKDTree, Qn, voxel: float,
+def _rejoin_pieces(rescanned: list[int], motions, found, lab_s, lab_e, S, tree_q: cKDTree, Q, Qn, voxel: float,
                    notes: list[str]) -> None:
-    """In place: a part whose labelled start points the new motion of a part hinge_valley moved (`rescanned`)
-    lands on the end surface at least as well as its own motion is a piece of that part, split off while its
-    motion was wrong, and joins it (103100 misaligned: 998 points of the lid's tip, found as a 1.26-unit
-    "slide" while the lid's pivot was 0.064 units off, 0.749 under their own motion, 0.932 under the lid's).
-    Parts are renumbered; the piece's inliers in `found` go to the part it joins. tree_q: the KD-tree of the
-    end surface (start world), normals Qn."""
-    todo = list(rescanned)
+    """In place: a part whose labelled points another part's motion lands on the other state's surface at
+    least as well as their own, in both states, is a piece of that part, split off with a motion of its
+    own, and joins it; the largest parts take pieces first. 103100 misaligned: 998 points of the lid's tip,
+    found as a 1.26-unit "slide" while the lid's pivot was 0.064 units off, 0.749 under their own motion,
+    0.932 under the lid's once hinge_valley had corrected it (`rescanned`, named in the note); 101085 at
+    capture seed 1: 319 points of its blade, which slides 0.50 along itself, found moving 1.1 units, 0.800
+    / 0.607 (start / end) under their own motion, 0.970 / 0.796 under the blade's, an extra joint. Parts
+    are renumbered; the piece's inliers in `found` go to the part it joins. tree_q: the KD-tree of the end
+    surface Q (start world), normals Qn."""
+    tree_p = None
+    todo = sorted(range(1, len(motions)), key=lambda k: -int(np.count_nonzero(lab_s == k)))
     while todo:
         k = todo.pop(0)
         for j in range(len(motions) - 1, 0, -1):
-            sel = lab_s == j
-            if j == k or not sel.any():
+            sel, sel_e = lab_s == j, lab_e == j
+            if j == k or not sel.any() or not sel_e.any():
                 continue
             own, theirs = (part_motion.surface_share(T, S.points[sel], S.normals[sel], tree_q, Qn, 2.0 * voxel)
                            for T in (motions[j], motions[k]))
             if theirs < own:
                 continue
-            notes.append(f"part_{j} ({int(sel.sum())} points) joined part_{k}: part_{k}'s corrected turn lands them "
-                         f"on the other state's surface as well as their own motion ({theirs:.3f} vs {own:.3f})")
+            tree_p = cKDTree(S.points) if tree_p is None else tree_p
+            own_e, theirs_e = (part_motion.surface_share(np.linalg.inv(T), Q[sel_e], Qn[sel_e], tree_p, S.normals,
+                                                         2.0 * voxel) for T in (motions[j], motions[k]))
+            if theirs_e < own_e:
+                continue
+            why = "corrected turn" if k in rescanned else "motion"
+            notes.append(f"part_{j} ({int(sel.sum())} points) joined part_{k}: part_{k}'s {why} lands them on the "
+                         f"other state's surface as well as their own motion ({theirs:.3f} vs {own:.3f} at the "
+                         f"start, {theirs_e:.3f} vs {own_e:.3f} at the end)")
             for lab in (lab_s, lab_e):
                 lab[lab == j] = k
                 lab[lab > j] -= 1
             found[k - 1].idx_start = np.union1d(found[k - 1].idx_start, found[j - 1].idx_start)
             found[k - 1].idx_end = np.union1d(found[k - 1].idx_end, found[j - 1].idx_end)
             del motions[j], found[j - 1]
+            rescanned[:] = [t - (t > j) for t in rescanned if t != j]
             k -= j < k
             todo = [t - (t > j) for t in todo if t != j]
 

@@ -631,15 +631,26 @@ def test_a_piece_split_off_a_rescanned_lid_joins_it_and_a_door_stays():
     found = [moving_parts.MovingPart(T, i, i, len(i)) for T, i in zip((T_lid, T_door, T_tip), idx)]
     motions, lab_s, lab_e, notes = [np.eye(4), T_lid, T_door, T_tip], lab.copy(), lab.copy(), []
     tree_q = cKDTree(Q)
-    _rejoin_pieces([1], motions, found, lab_s, lab_e, SimpleNamespace(points=P, normals=Pn), tree_q, Qn, voxel,
-                   notes)
+    S = SimpleNamespace(points=P, normals=Pn)
+    _rejoin_pieces([1], motions, found, lab_s, lab_e, S, tree_q, Q, Qn, voxel, notes)
     assert len(motions) == 3 and len(found) == 2 and "part_3" in notes[0] and "joined part_1" in notes[0]
+    assert "corrected turn" in notes[0]
     assert np.all(lab_s[: len(lid)] == 1) and np.all(lab_s[len(lid):] == 2) and np.array_equal(lab_s, lab_e)
     assert np.array_equal(found[0].idx_start, np.flatnonzero(lab_s == 1))
-    # nothing rescanned: nothing joins
-    motions, lab_s = [np.eye(4), T_lid, T_door, T_tip], lab.copy()
-    _rejoin_pieces([], motions, found, lab_s, lab.copy(), SimpleNamespace(points=P, normals=Pn), tree_q, Qn, voxel,
-                   [])
+    # a piece joins whatever part's motion lands it, rescanned or not (101085 at capture seed 1: a stretch of
+    # its blade, which slides along itself, found moving twice as far)
+    found = [moving_parts.MovingPart(T, i, i, len(i)) for T, i in zip((T_lid, T_door, T_tip), idx)]
+    motions, lab_s, lab_e, notes = [np.eye(4), T_lid, T_door, T_tip], lab.copy(), lab.copy(), []
+    _rejoin_pieces([], motions, found, lab_s, lab_e, S, tree_q, Q, Qn, voxel, notes)
+    assert len(motions) == 3 and "joined part_1: part_1's motion" in notes[0] and np.all(lab_s[len(lid):] == 2)
+    # the piece's end points must land too: end points that only their own motion carries home keep it apart
+    Q2 = np.r_[Q, transform_points(T_tip, lid[tip]) + [0, 0, 0.2]]
+    Qn2 = np.r_[Qn, lid_n[tip]]
+    lab_e2 = np.r_[lab, np.full(int(tip.sum()), 3)]
+    lab_e2[: len(lid)][tip] = 1
+    motions, lab_s = [np.eye(4), T_lid, T_door, _rigid([0, 0, 0], [0, 0, 0.2]) @ T_tip], lab.copy()
+    found = [moving_parts.MovingPart(T, i, i, len(i)) for T, i in zip(motions[1:], idx)]
+    _rejoin_pieces([], motions, found, lab_s, lab_e2, S, cKDTree(Q2), Q2, Qn2, voxel, [])
     assert len(motions) == 4
 
 
