@@ -644,10 +644,11 @@ def explanation_cost(G: np.ndarray, parts: list[moving_parts.MovingPart], P: np.
     return unexplained, float(np.mean(np.linalg.norm(X - P, axis=1)))
 
 
-def _pieces_turned_alike(parts: list[moving_parts.MovingPart], P: np.ndarray, voxel: float) -> set[int]:
+def _pieces_turned_alike(parts: list[moving_parts.MovingPart], P: np.ndarray, voxel: float,
+                         alike_deg: float = 0.5) -> set[int]:
     """Indices of the smaller part of every pair that _turned_alike_pairs finds."""
     return {i if len(parts[i].idx_start) < len(parts[j].idx_start) else j
-            for i, j in _turned_alike_pairs(parts, P, voxel)}
+            for i, j in _turned_alike_pairs(parts, P, voxel, alike_deg=alike_deg)}
 
 
 def _turned_alike_pairs(parts: list[moving_parts.MovingPart], P: np.ndarray, voxel: float,
@@ -751,8 +752,7 @@ def _without_splinters(parts: list[moving_parts.MovingPart], points: np.ndarray,
     start points, 0.67 of them on the seat by the unturned account, turned 3.9 degrees off the seat
     around another centre, and explained 0.029 of the points more than the unturned base with the seat
     alone: the seat came out 72 degrees off)."""
-    drop = {i if len(parts[i].idx_start) < len(parts[j].idx_start) else j
-            for i, j in _turned_alike_pairs(parts, points, voxel, alike_deg=alike_deg)}
+    drop = _pieces_turned_alike(parts, points, voxel, alike_deg)
     return [p for k, p in enumerate(parts) if k not in drop]
 
 
