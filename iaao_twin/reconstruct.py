@@ -15,7 +15,7 @@ from __future__ import annotations
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -50,8 +50,8 @@ class ReconstructConfig:
         "help": "smallest moving part, as a fraction of the object's points"})
     max_parts: int = field(default=12, metadata={"help": "most moving parts to look for"})
     small_parts: bool = field(default=True, metadata={
-        "help": "after the labels, look among the base's points for small parts that turn and move their points "
-                "by about a voxel (a chair's casters; see small_parts.py)"})
+        "help": "with gravity, after the labels, look among the base's points for small parts that turn and move "
+                "their points by about a voxel (a chair's casters; see small_parts.py)"})
     changed_share: float = field(default=0.02, metadata={
         "help": "when no part is found, a note says so if this share of the points changed all the same"})
     min_confidence: float = field(default=0.5, metadata={
@@ -161,6 +161,28 @@ def reconstruct(cfg: ReconstructConfig) -> ReconstructResult:
         timer.close()
 
 
+def _align(S, E, voxel: float, cfg: ReconstructConfig, notes: list[str],
+           min_inliers: float = 0.1) -> tuple[global_align.AlignResult, ReconstructConfig]:
+    """The global alignment of the end state's Gaussians E onto the start's S, and the config to go on
+    with. With gravity, an alignment that puts fewer than min_inliers of the end points on the start
+    surface means the ground prior does not hold (over the 103 twins of the thirty-second session's benches
+    the least was 0.316): the states are aligned again without it, and when that explains more the whole
+    reconstruction goes on without gravity, with a note (103100 at capture seed 2: its stapler body turned
+    through the ground in the end state, 0.008 explained, 8 extra joints)."""
+    al = global_align.align_states(S.points, S.normals, E.points, E.normals, voxel, gravity=cfg.gravity,
+                                   seed=cfg.seed)
+    if not cfg.gravity or al.inlier_fraction >= min_inliers:
+        return al, cfg
+    free = global_align.align_states(S.points, S.normals, E.points, E.normals, voxel, gravity=False,
+                                     seed=cfg.seed)
+    if free.inlier_fraction <= al.inlier_fraction:
+        return al, cfg
+    notes.append(f"gravity: the states stand on the ground differently (aligned on it, {al.inlier_fraction:.3f} of "
+                 f"the end points land on the start's surface; without it {free.inlier_fraction:.3f}): reconstructed "
+                 "without gravity (as --no-gravity; the base's bottom is left open and axes are not snapped)")
+    return free, replace(cfg, gravity=False)
+
+
 def _quiet_open3d() -> None:
     import open3d as o3d
 
@@ -182,8 +204,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                          f"{int(smoothed.sum())} of {len(noise)} views smoothed before fusion")
     S, E = data["start"].g, data["end"].g
     with timer("global_align"):
-        al = global_align.align_states(S.points, S.normals, E.points, E.normals, voxel, gravity=cfg.gravity,
-                                       seed=cfg.seed)
+        al, cfg = _align(S, E, voxel, cfg, notes)
     tau, margin = 2.0 * voxel, 3.0 * voxel
     min_points = max(20, int(cfg.min_part_fraction * min(S.n, E.n)))
     with timer("moving_parts"):
@@ -273,7 +294,9 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                              f"({'kept' if r.accepted else 'rejected'})")
         _rejoin_pieces(rescanned, motions, found, lab_s, lab_e, S, tree_q, Q, Qn, voxel, notes)
     with timer("small_parts"):
-        if cfg.small_parts:
+        # only with gravity: the stage's tests were set on captures standing on the ground, and without it
+        # it took 667 base points of 103100 at capture seed 2 (its base's rim, by a 179.5-degree turn)
+        if cfg.small_parts and cfg.gravity:
             small = small_parts.find_small_parts(S.points, S.normals, lab_s == 0, Q, Qn, lab_e == 0,
                                                  data["start"].images, data["end"].images, G, voxel, motions,
                                                  gravity=cfg.gravity, tree_q=tree_q)

@@ -890,3 +890,33 @@ def test_discovery_stops_after_two_rounds_that_find_nothing_big_enough(monkeypat
     assert np.linalg.norm(parts[0].T[:3, 3] - T_drw[:3, 3]) < 0.005
     # one round finds the drawer, two find the block too small; without the stop it ran all 16 rounds
     assert len(calls) == 3
+
+
+def test_an_end_state_not_standing_as_the_start_does_is_aligned_without_gravity():
+    # 103100 at capture seed 2: its body turned through the ground in the end state, and the alignment on
+    # the ground put 0.008 of the end points on the start's surface; without gravity the states align
+    from types import SimpleNamespace
+
+    from iaao_twin.reconstruct import ReconstructConfig, _align
+
+    rng = np.random.default_rng(21)
+    # a pole with a flag and a sign: lying on its side, no turn about z puts a tenth of it on its old place
+    boxes = [([0, 0, 0], [0.06, 0.06, 1.0]), ([0, 0, 1.0], [0.2, 0.1, 1.1]), ([0.06, 0, 0.3], [0.16, 0.03, 0.4])]
+    parts = [_box_surface(lo, hi, 0.01, rng) for lo, hi in boxes]
+    P, N = np.concatenate([p for p, _ in parts]), np.concatenate([n for _, n in parts])
+    start = SimpleNamespace(points=P, normals=N)
+    cfg = ReconstructConfig(capture="c", out="o")
+    # the end lies on its side (a turn of 90 degrees about x)
+    T = _rigid([np.pi / 2, 0, 0], [0.1, 0.4, 0.05])
+    side = SimpleNamespace(points=transform_points(T, P), normals=N @ T[:3, :3].T)
+    notes = []
+    al, used = _align(start, side, 0.01, cfg, notes)
+    assert not used.gravity and cfg.gravity and "without gravity" in notes[0]
+    err = al.T_start_from_end @ T
+    assert part_motion.rotation_angle_deg(err) < 1.0 and np.linalg.norm(err[:3, 3]) < 0.02
+    # standing as at the start, turned about z: gravity stays
+    T = _rigid([0, 0, 0.7], [0.1, 0.4, 0.0])
+    turned = SimpleNamespace(points=transform_points(T, P), normals=N @ T[:3, :3].T)
+    notes = []
+    al, used = _align(start, turned, 0.01, cfg, notes)
+    assert used.gravity and not notes and part_motion.rotation_angle_deg(al.T_start_from_end @ T) < 1.0
