@@ -166,7 +166,7 @@ def find_small_parts(P: np.ndarray, Pn: np.ndarray, base_s: np.ndarray, Q: np.nd
     of them is a piece of that part, not a new one. tree_q: a KD-tree over Q, if the caller has one.
     """
     tau = cfg.tau_voxels * voxel
-    tree_q, tree_p = tree_q or cKDTree(Q), cKDTree(P)
+    tree_q, tree_p = cKDTree(Q) if tree_q is None else tree_q, cKDTree(P)
     size = float(np.linalg.norm(np.ptp(P, axis=0)))
     idx_s = changed_points(P, Pn, np.flatnonzero(base_s), Q, Qn, tree_q, end_obs, np.linalg.inv(G), voxel, cfg)
     idx_e = changed_points(Q, Qn, np.flatnonzero(base_e), P, Pn, tree_p, start_obs, np.eye(4), voxel, cfg)
