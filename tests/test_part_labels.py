@@ -53,8 +53,29 @@ def test_fits_need_agreeing_normals():
     up = np.tile([0.0, 0.0, 1.0], (len(floor), 1))
     side = up.copy()
     side[0] = [1.0, 0.0, 0.0]
-    fits = part_labels._fits(floor, side, cKDTree(floor), up, [np.eye(4), lift], tau=0.02)
+    fits = part_labels._partners(floor, side, cKDTree(floor), up, [np.eye(4), lift], tau=0.02) >= 0
     assert fits[1:, 0].all() and not fits[0, 0] and not fits[:, 1].any()
+
+
+def test_a_blade_sliding_along_itself_in_a_handle_is_labelled_through_its_partners():
+    # a blade (a strip at y = 0, x 0..1) slides 0.4 out along x beside a handle's rail (a strip at y = 0.1,
+    # x 0..1) that is a prism along x too: most points of both fit staying put and the slide alike. Only
+    # the blade's far end and the rail's ends fit one motion; each other point's partners carry that
+    # evidence along, and every point gets its part. The nearest-explained-point vote gave the blade's
+    # tip and middle, whose nearest explained points are the rail's, to the base.
+    x = np.arange(0.0, 1.0 + 1e-9, 0.01)
+    blade, rail = np.c_[x, np.zeros_like(x), np.zeros_like(x)], np.c_[x, np.full_like(x, 0.1), np.zeros_like(x)]
+    slide = np.eye(4)
+    slide[0, 3] = 0.4
+    ps = np.r_[blade, rail]
+    qe = np.r_[blade + [0.4, 0, 0], rail]
+    up = np.tile([0.0, 0.0, 1.0], (len(ps), 1))
+    truth = np.r_[np.ones(len(x), int), np.zeros(len(x), int)]
+    fits = part_labels._partners(ps, up, cKDTree(qe), up, [np.eye(4), slide], tau=0.015) >= 0
+    assert (fits.sum(1) == 2).mean() > 0.5  # most points are ambiguous on their own
+    lab_s, lab_e = part_labels.assign_labels(ps, up, qe, up, [np.eye(4), slide], tau=0.015)
+    assert lab_s.tolist() == truth.tolist()
+    assert lab_e.tolist() == truth.tolist()
 
 
 def _two_plates():
