@@ -78,6 +78,44 @@ def test_a_blade_sliding_along_itself_in_a_handle_is_labelled_through_its_partne
     assert lab_e.tolist() == truth.tolist()
 
 
+def _grid(rows: np.ndarray, cols: np.ndarray):
+    """Points (n, 3) at z = 0 on a 0.01 grid from (n,) integer rows and columns, and their 4-neighbour
+    graph (n, n) weighted by distance, standing in for a surface graph."""
+    from scipy.sparse import coo_matrix
+
+    pts = np.c_[cols * 0.01, rows * 0.01, np.zeros(len(rows))]
+    at = {(r, c): k for k, (r, c) in enumerate(zip(rows.tolist(), cols.tolist()))}
+    pairs = [(k, at[(r + dr, c + dc)]) for k, (r, c) in enumerate(zip(rows.tolist(), cols.tolist()))
+             for dr, dc in ((0, 1), (1, 0)) if (r + dr, c + dc) in at]
+    a, b = np.array(pairs).T
+    g = coo_matrix((np.full(2 * len(a), 0.01), (np.r_[a, b], np.r_[b, a])), shape=(len(pts),) * 2).tocsr()
+    return pts, g
+
+
+def test_partners_take_no_evidence_from_a_rim_coincidence():
+    # a body wall (rows 0-9, columns 0-99) that a drawer (rows 30-39, columns 0-59) slides 0.4 along; the
+    # end state does not see the wall's first two columns, so the start's first column fits only the
+    # drawer's slide: a coincidence at the wall's rim. Seeded from it, partners would carry the drawer's
+    # label along the wall every 0.4 units; the eroded sources leave it out
+    rr, cc = np.mgrid[0:10, 0:100]
+    wall_r, wall_c = rr.ravel(), cc.ravel()
+    dr, dc = np.mgrid[30:40, 0:60]
+    ps, g_s = _grid(np.r_[wall_r, dr.ravel()], np.r_[wall_c, dc.ravel()])
+    seen = wall_c >= 2
+    qe, g_e = _grid(np.r_[wall_r[seen], dr.ravel()], np.r_[wall_c[seen], dc.ravel() + 40])
+    slide = np.eye(4)
+    slide[0, 3] = 0.4
+    up_s, up_e = np.tile([0.0, 0.0, 1.0], (len(ps), 1)), np.tile([0.0, 0.0, 1.0], (len(qe), 1))
+    motions = [np.eye(4), slide]
+    fits = part_labels._partners(ps, up_s, cKDTree(qe), up_e, motions, tau=0.015) >= 0
+    assert (fits[:10 * 100][wall_c == 0] == [False, True]).all()  # the coincidence
+    truth_e = np.r_[np.zeros(int(seen.sum()), int), np.ones(dr.size, int)]
+    lab_s, lab_e = part_labels.assign_labels(ps, up_s, qe, up_e, motions, tau=0.015, graphs=(g_s, g_e))
+    n = len(wall_r)
+    assert (lab_s[:n][wall_c >= 1] == 0).all() and (lab_s[n:] == 1).all()
+    assert (lab_e == truth_e).all()
+
+
 def _two_plates():
     """Pixel samples of one 40 x 40 px view of two coplanar plates (z=0) with a one-pixel gap of no depth
     between them at column 20: left plate columns 0-19, right plate columns 21-39; one Gaussian per
