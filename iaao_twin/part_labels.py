@@ -1,11 +1,9 @@
 """Part labels per point of both states, from the part motions found by moving_parts.
 
 A point that exactly one motion explains (it lands on the other state's surface, normals agreeing, under
-that motion) takes that label. A point several motions explain takes the one its partners (the points
-those motions land it on) allow, where they decide it (_resolve_by_partners). The others (still
-undecided, e.g. a wall a drawer slides along, or explained by none, e.g. a drawer's inside seen only when
-it is open) take the label of the nearest explained point along the observed surface, among the labels
-still allowed for them:
+that motion) takes that label. The others (explained by several motions, e.g. a wall a drawer slides
+along, or by none, e.g. a drawer's inside seen only when it is open) take the label of the nearest
+explained point along the observed surface, among the labels still allowed for them:
 
 - the surface graph joins Gaussians whose pixels are neighbours in some view with no depth jump between
   them, so a label spreads over one rigid body's connected surface and not across the gap to another
@@ -35,7 +33,7 @@ from . import neighbours
 from .gaussians import PixelSamples, StateImages
 from .joints import transform_points
 from .moving_parts import visibility_votes
-from .part_motion import matched_nearest
+from .part_motion import matched
 
 
 def surface_graph(samples: PixelSamples, pixel_to_gauss: np.ndarray, points: np.ndarray,
@@ -97,79 +95,36 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
     Returns (labels_start (n,), labels_end (m,)), -1 = no label allowed.
     """
     inv = [np.linalg.inv(T) for T in motions]
-    partners = (_partners(ps, ns, cKDTree(qe), ne, motions, tau), _partners(qe, ne, cKDTree(ps), ns, inv, tau))
-    possible: list[np.ndarray | None] = [None, None]
+    fits_s = _fits(ps, ns, cKDTree(qe), ne, motions, tau)
+    fits_e = _fits(qe, ne, cKDTree(ps), ns, inv, tau)
+    possible_s = possible_e = None
     if visibility is not None:
         obs_s, obs_e, T_es, margin = visibility
-        possible = [_possible(ps, partners[0] >= 0, [T_es @ T for T in motions], obs_e, margin),
-                    _possible(qe, partners[1] >= 0, inv, obs_s, margin)]
-    states = []
-    for i, p in enumerate(partners):
-        fits, g = p >= 0, None if graphs is None else graphs[i]
-        allowed = np.where(fits.any(1, keepdims=True), fits, True if possible[i] is None else possible[i])
+        possible_s = _possible(ps, fits_s, [T_es @ T for T in motions], obs_e, margin)
+        possible_e = _possible(qe, fits_e, inv, obs_s, margin)
+    out = []
+    for P, N, fits, possible, g in ((ps, ns, fits_s, possible_s, None if graphs is None else graphs[0]),
+                                    (qe, ne, fits_e, possible_e, None if graphs is None else graphs[1])):
+        allowed = np.where(fits.any(1, keepdims=True), fits, True if possible is None else possible)
         lab = np.where(fits.sum(1) == 1, np.argmax(fits, 1), -1)
-        within = sources = None
         if g is not None:
             # per label, the graph over the points allowed that label (an explained point is allowed its
             # own): its components prune the sources, its paths carry them
             within = [_restrict(g, allowed[:, label]) for label in range(allowed.shape[1])]
             sources = _prune(within, _erode(g, lab))
-        states.append((fits, allowed, lab, within, sources))
-    # the points several motions explain, decided by their partners from the sources only: a rim's
-    # coincidence (45940's body wall fitting its drawer's slide) would carry its label along a whole wall
-    resolved = _resolve_by_partners(partners, tuple(st[2] if st[4] is None else st[4] for st in states))
-    out = []
-    for (P, N, g), (fits, allowed, lab, within, sources), res in zip(
-            ((ps, ns, None if graphs is None else graphs[0]), (qe, ne, None if graphs is None else graphs[1])),
-            states, resolved):
-        lab = np.where(lab >= 0, lab, res)
-        if g is not None:
-            sources = np.where(sources >= 0, sources, res)
             lab = np.where(lab >= 0, lab, _propagate(within, sources, allowed))
             lab = _patch_vote(g, N, lab, ~fits.any(1), allowed)
-        out.append(_vote(P, lab, allowed, k, fill_base=possible[0] is None))
+        out.append(_vote(P, lab, allowed, k, fill_base=possible is None))
     return out[0], out[1]
 
 
-def _partners(P: np.ndarray, Pn: np.ndarray, tree_other: cKDTree, Qn: np.ndarray, to_other: list[np.ndarray],
-              tau: float) -> np.ndarray:
-    """(n, L) int: for each of the (n, 3) points and each motion, the other state's point (the tree's,
-    normals Qn) it lands on, within tau with agreeing normals, or -1: the motions it fits. Without the
-    normal test, the rims of a drawer fitted the cabinet's frame they pass."""
-    return np.stack([matched_nearest(transform_points(T, P), Pn @ T[:3, :3].T, tree_other, Qn, tau, 0.5)[1]
+def _fits(P: np.ndarray, Pn: np.ndarray, tree_other: cKDTree, Qn: np.ndarray, to_other: list[np.ndarray],
+          tau: float) -> np.ndarray:
+    """(n, L) bool: the (n, 3) points that each motion puts within tau of the other state's points (the
+    tree's, normals Qn) with agreeing normals; without the normal test, the rims of a drawer fitted the
+    cabinet's frame they pass."""
+    return np.stack([matched(transform_points(T, P), Pn @ T[:3, :3].T, tree_other, Qn, tau, 0.5)
                      for T in to_other], 1)
-
-
-def _resolve_by_partners(partners: tuple[np.ndarray, np.ndarray], seeds: tuple[np.ndarray, np.ndarray],
-                         rounds: int = 30) -> tuple[np.ndarray, np.ndarray]:
-    """Labels (n,), (m,) of both states' points: the seeds' (the points that fit one motion, or the core of
-    them), and for a point that fits several motions, the one its partners allow. A point and the point a
-    motion lands it on are one physical point when that motion is its part's: so a motion is ruled out
-    when its partner is labelled otherwise, and the one left, or the one motion whose partner carries it,
-    is taken; a decision is the partner's evidence in turn, and it travels along a part that slides or
-    turns along itself (101085's blade slides in its handle, and both are long prisms: the blade's tip,
-    out of the handle in both states, fits the blade's slide and staying put, but under the slide lands on
-    the part of the blade that only the slide explains; the handle's rails likewise end where only staying
-    put explains them). -1: none or undecided. partners: (start (n, L), end (m, L)), _partners both ways;
-    seeds: (n,), (m,) labels, -1 = none."""
-    labs = [s.copy() for s in seeds]
-    L = np.arange(partners[0].shape[1])
-    for _ in range(rounds):
-        new = []
-        for p, lab, other in ((partners[0], labs[0], labs[1]), (partners[1], labs[1], labs[0])):
-            lab = lab.copy()
-            und = np.flatnonzero((lab < 0) & ((p >= 0).sum(1) >= 2))
-            cand = p[und] >= 0
-            pl = np.where(cand, other[np.maximum(p[und], 0)], -1)  # (u, L) each motion's partner's label
-            left = cand & ~((pl >= 0) & (pl != L))
-            backed = left & (pl == L)
-            pick = np.where(left.sum(1) == 1, np.argmax(left, 1), np.where(backed.sum(1) == 1, np.argmax(backed, 1), -1))
-            lab[und] = pick
-            new.append(lab)
-        if all((a == b).all() for a, b in zip(new, labs)):
-            break
-        labs = new
-    return labs[0], labs[1]
 
 
 def _possible(points: np.ndarray, fits: np.ndarray, to_other: list[np.ndarray], other_obs: StateImages,

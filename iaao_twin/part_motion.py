@@ -95,26 +95,16 @@ def candidate_inits(S: np.ndarray, E: np.ndarray) -> list[np.ndarray]:
     return out
 
 
-def matched_nearest(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
-                    k: int = 4) -> tuple[np.ndarray, np.ndarray]:
-    """For each (n, 3) point, its nearest tree point within tau whose normal agrees (cos > min_cos), of the
-    k nearest: (distance (n,), inf when there is none; tree index (n,), -1 when there is none)."""
+def matched_distance(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
+                     k: int = 4) -> np.ndarray:
+    """(n,) distance from each (n, 3) point to its nearest tree point within tau whose normal agrees
+    (cos > min_cos), inf when there is none (of the k nearest)."""
     k = min(k, tree.n)
     d, j = neighbours.query(tree, P, k=k, distance_upper_bound=tau)
     d, j = d.reshape(len(P), k), j.reshape(len(P), k)
     ok = np.isfinite(d)
     cos = np.einsum("nkc,nc->nk", Qn[np.where(ok, j, 0)], Pn)
-    d = np.where(ok & (cos > min_cos), d, np.inf)
-    best = np.argmin(d, 1)
-    dist = d[np.arange(len(P)), best]
-    return dist, np.where(np.isfinite(dist), j[np.arange(len(P)), best], -1)
-
-
-def matched_distance(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,
-                     k: int = 4) -> np.ndarray:
-    """(n,) distance from each (n, 3) point to its nearest tree point within tau whose normal agrees
-    (cos > min_cos), inf when there is none (of the k nearest)."""
-    return matched_nearest(P, Pn, tree, Qn, tau, min_cos, k)[0]
+    return np.where(ok & (cos > min_cos), d, np.inf).min(1)
 
 
 def matched(P: np.ndarray, Pn: np.ndarray, tree: cKDTree, Qn: np.ndarray, tau: float, min_cos: float,

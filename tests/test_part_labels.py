@@ -53,67 +53,8 @@ def test_fits_need_agreeing_normals():
     up = np.tile([0.0, 0.0, 1.0], (len(floor), 1))
     side = up.copy()
     side[0] = [1.0, 0.0, 0.0]
-    fits = part_labels._partners(floor, side, cKDTree(floor), up, [np.eye(4), lift], tau=0.02) >= 0
+    fits = part_labels._fits(floor, side, cKDTree(floor), up, [np.eye(4), lift], tau=0.02)
     assert fits[1:, 0].all() and not fits[0, 0] and not fits[:, 1].any()
-
-
-def test_a_blade_sliding_along_itself_in_a_handle_is_labelled_through_its_partners():
-    # a blade (a strip at y = 0, x 0..1) slides 0.4 out along x beside a handle's rail (a strip at y = 0.1,
-    # x 0..1) that is a prism along x too: most points of both fit staying put and the slide alike. Only
-    # the blade's far end and the rail's ends fit one motion; each other point's partners carry that
-    # evidence along, and every point gets its part. The nearest-explained-point vote gave the blade's
-    # tip and middle, whose nearest explained points are the rail's, to the base.
-    x = np.arange(0.0, 1.0 + 1e-9, 0.01)
-    blade, rail = np.c_[x, np.zeros_like(x), np.zeros_like(x)], np.c_[x, np.full_like(x, 0.1), np.zeros_like(x)]
-    slide = np.eye(4)
-    slide[0, 3] = 0.4
-    ps = np.r_[blade, rail]
-    qe = np.r_[blade + [0.4, 0, 0], rail]
-    up = np.tile([0.0, 0.0, 1.0], (len(ps), 1))
-    truth = np.r_[np.ones(len(x), int), np.zeros(len(x), int)]
-    fits = part_labels._partners(ps, up, cKDTree(qe), up, [np.eye(4), slide], tau=0.015) >= 0
-    assert (fits.sum(1) == 2).mean() > 0.5  # most points are ambiguous on their own
-    lab_s, lab_e = part_labels.assign_labels(ps, up, qe, up, [np.eye(4), slide], tau=0.015)
-    assert lab_s.tolist() == truth.tolist()
-    assert lab_e.tolist() == truth.tolist()
-
-
-def _grid(rows: np.ndarray, cols: np.ndarray):
-    """Points (n, 3) at z = 0 on a 0.01 grid from (n,) integer rows and columns, and their 4-neighbour
-    graph (n, n) weighted by distance, standing in for a surface graph."""
-    from scipy.sparse import coo_matrix
-
-    pts = np.c_[cols * 0.01, rows * 0.01, np.zeros(len(rows))]
-    at = {(r, c): k for k, (r, c) in enumerate(zip(rows.tolist(), cols.tolist()))}
-    pairs = [(k, at[(r + dr, c + dc)]) for k, (r, c) in enumerate(zip(rows.tolist(), cols.tolist()))
-             for dr, dc in ((0, 1), (1, 0)) if (r + dr, c + dc) in at]
-    a, b = np.array(pairs).T
-    g = coo_matrix((np.full(2 * len(a), 0.01), (np.r_[a, b], np.r_[b, a])), shape=(len(pts),) * 2).tocsr()
-    return pts, g
-
-
-def test_partners_take_no_evidence_from_a_rim_coincidence():
-    # a body wall (rows 0-9, columns 0-99) that a drawer (rows 30-39, columns 0-59) slides 0.4 along; the
-    # end state does not see the wall's first two columns, so the start's first column fits only the
-    # drawer's slide: a coincidence at the wall's rim. Seeded from it, partners would carry the drawer's
-    # label along the wall every 0.4 units; the eroded sources leave it out
-    rr, cc = np.mgrid[0:10, 0:100]
-    wall_r, wall_c = rr.ravel(), cc.ravel()
-    dr, dc = np.mgrid[30:40, 0:60]
-    ps, g_s = _grid(np.r_[wall_r, dr.ravel()], np.r_[wall_c, dc.ravel()])
-    seen = wall_c >= 2
-    qe, g_e = _grid(np.r_[wall_r[seen], dr.ravel()], np.r_[wall_c[seen], dc.ravel() + 40])
-    slide = np.eye(4)
-    slide[0, 3] = 0.4
-    up_s, up_e = np.tile([0.0, 0.0, 1.0], (len(ps), 1)), np.tile([0.0, 0.0, 1.0], (len(qe), 1))
-    motions = [np.eye(4), slide]
-    fits = part_labels._partners(ps, up_s, cKDTree(qe), up_e, motions, tau=0.015) >= 0
-    assert (fits[:10 * 100][wall_c == 0] == [False, True]).all()  # the coincidence
-    truth_e = np.r_[np.zeros(int(seen.sum()), int), np.ones(dr.size, int)]
-    lab_s, lab_e = part_labels.assign_labels(ps, up_s, qe, up_e, motions, tau=0.015, graphs=(g_s, g_e))
-    n = len(wall_r)
-    assert (lab_s[:n][wall_c >= 1] == 0).all() and (lab_s[n:] == 1).all()
-    assert (lab_e == truth_e).all()
 
 
 def _two_plates():
