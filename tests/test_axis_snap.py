@@ -22,9 +22,10 @@ HINGE = np.array([0.21, -0.18, 0.0])  # the door's edge at y = -0.18
 
 def _scene(part, motion):
     """The part's start points and normals, and the end state (body + moved part) in the start world."""
-    P, Pn = surface_samples([part], 6000)
-    B, Bn = surface_samples([box_between(*BODY)], 12000)
-    Qp, Qpn = surface_samples([part.copy().apply_transform(motion)], 6000)
+    rng = np.random.default_rng(0)
+    P, Pn = surface_samples([part], 6000, rng)
+    B, Bn = surface_samples([box_between(*BODY)], 12000, rng)
+    Qp, Qpn = surface_samples([part.copy().apply_transform(motion)], 6000, rng)
     return P, Pn, np.concatenate([B, Qp]), np.concatenate([Bn, Qpn])
 
 

@@ -27,10 +27,13 @@ def box_between(lo, hi) -> trimesh.Trimesh:
     return box((lo + hi) / 2, hi - lo)
 
 
-def surface_samples(meshes, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """n area-weighted points on the union of meshes and their faces' normals: ((n, 3), (n, 3))."""
+def surface_samples(meshes, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """n area-weighted points on the union of meshes and their faces' normals: ((n, 3), (n, 3)).
+
+    rng is the caller's stream: one per scene keeps a test's points the same whichever tests ran before it,
+    while the scene's several calls still draw different points."""
     m = trimesh.util.concatenate(meshes)
-    p, f = m.sample(n, return_index=True)
+    p, f = trimesh.sample.sample_surface(m, n, seed=rng)
     return p, m.face_normals[f]
 
 

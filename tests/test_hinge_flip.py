@@ -32,9 +32,10 @@ def test_a_doors_twin_motion_gives_way_to_its_hinge():
     body = [box_between((-0.2, -0.2, 0), (0.2, 0.2, 0.4))]
     door = box_between((0.2, -0.18, 0.02), (0.22, 0.18, 0.38))
     opened = door.copy().apply_transform(OPEN)
-    P, Pn = surface_samples([door], 6000)
-    Q_door, Qn_door = surface_samples([opened], 6000)
-    B, Bn = surface_samples(body, 12000)
+    rng = np.random.default_rng(0)
+    P, Pn = surface_samples([door], 6000, rng)
+    Q_door, Qn_door = surface_samples([opened], 6000, rng)
+    B, Bn = surface_samples(body, 12000, rng)
     Q, Qn = np.concatenate([B, Q_door]), np.concatenate([Bn, Qn_door])
     start, end = _images(body + [door]), _images(body + [opened])
     # the twin: the plate turned the other way, 110 degrees about its centre line, lands on itself

@@ -20,9 +20,10 @@ HINGE = np.array([0.21, 0.0, 0.02])  # the door's bottom edge: an oven's door
 
 def _scene(motion):
     door = box_between(*DOOR)
-    P, Pn = surface_samples([door], 6000)
-    B, Bn = surface_samples([box_between(*BODY)], 12000)
-    Qp, Qpn = surface_samples([door.copy().apply_transform(motion)], 6000)
+    rng = np.random.default_rng(0)
+    P, Pn = surface_samples([door], 6000, rng)
+    B, Bn = surface_samples([box_between(*BODY)], 12000, rng)
+    Qp, Qpn = surface_samples([door.copy().apply_transform(motion)], 6000, rng)
     return P, Pn, np.concatenate([B, Qp]), np.concatenate([Bn, Qpn])
 
 

@@ -26,10 +26,10 @@ def _handle() -> trimesh.Trimesh:
     return trimesh.util.concatenate([bar, foot])
 
 
-def _state(meshes, n_per_m2: float = 40000.0):
+def _state(meshes, rng: np.random.Generator, n_per_m2: float = 40000.0):
     """Points and normals (n_per_m2 surface samples per square unit) and 16 views of the meshes."""
     n = int(n_per_m2 * sum(m.area for m in meshes))
-    P, Pn = surface_samples(meshes, n)
+    P, Pn = surface_samples(meshes, n, rng)
     views = [render([(m, (150, 150, 150)) for m in meshes], T, K, W, H)
              for T in ring_poses(16, 1.2, 0.9, target=(0, 0, 0.08))]
     obs = StateImages(depth_m=np.stack([v.depth_m for v in views]), mask=np.stack([v.ids >= 0 for v in views]),
@@ -42,8 +42,9 @@ def _find(turn_deg: float):
     plinth = box_between((-0.4, -0.4, 0.0), (0.4, 0.4, 0.1))
     handle = _handle()
     turned = handle.copy().apply_transform(rotation_about(np.array([0.0, 0.0, 1.0]), STEM, np.radians(turn_deg)))
-    P, Pn, start = _state([plinth, handle])
-    Q, Qn, end = _state([plinth, turned])
+    rng = np.random.default_rng(0)
+    P, Pn, start = _state([plinth, handle], rng)
+    Q, Qn, end = _state([plinth, turned], rng)
     parts = find_small_parts(P, Pn, np.ones(len(P), bool), Q, Qn, np.ones(len(Q), bool), start, end, np.eye(4),
                              VOXEL, [np.eye(4)])
     return parts, P, handle
