@@ -11,6 +11,11 @@ explained point along the observed surface, among the labels still allowed for t
 - only the core of each explained region spreads: explained points at the rim of a region are often
   coincidences (a drawer's side wall near the cabinet's frame fits the base's motion), so the sources are
   eroded a few rings, and explained points cut off from their label's main region are dropped;
+- two points that several motions explain are not joined across a colour edge (`delta_e` CIELAB units
+  apart): their motions cannot tell them apart, their colours can (41083's door CD-m 2.26 -> 0.16 without
+  those edges; a blade sliding along itself in a handle of another colour); a point one motion explains
+  keeps its edges, so a handle of another colour stays joined to its drawer (cutting those too gave the
+  built-in storage CD-m 17.2 for 0.79);
 - a point no motion explains may only take a label whose motion carries it somewhere the other state's
   cameras did not see through (visibility), else it is left out (-1);
 - a smooth patch of points no motion explains (graph edges whose normals agree within `patch_cos`) is
@@ -84,7 +89,8 @@ def surface_graph(samples: PixelSamples, pixel_to_gauss: np.ndarray, points: np.
 def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray, motions: list[np.ndarray],
                   tau: float, graphs: tuple[csr_matrix, csr_matrix] | None = None,
                   visibility: tuple[StateImages, StateImages, np.ndarray, float] | None = None,
-                  k: int = 8) -> tuple[np.ndarray, np.ndarray]:
+                  k: int = 8, colors: tuple[np.ndarray, np.ndarray] | None = None,
+                  delta_e: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
     """Label every point of both states with the motion that explains it (see the module docstring).
 
     ps, ns : (n, 3) start points and normals; qe, ne : (m, 3) end points and normals in the start world.
@@ -92,6 +98,7 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
     graphs : (start, end) surface graphs (surface_graph); without them the unexplained take the vote of
     their k nearest explained points, which is also the fallback for points the graph does not reach.
     visibility : (start images, end images, T_end_from_start (4, 4) world to world, margin).
+    colors : (start (n, 3), end (m, 3)) the points' colours in [0, 1], for the graphs' colour edges.
     Returns (labels_start (n,), labels_end (m,)), -1 = no label allowed.
     """
     inv = [np.linalg.inv(T) for T in motions]
@@ -103,11 +110,13 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
         possible_s = _possible(ps, fits_s, [T_es @ T for T in motions], obs_e, margin)
         possible_e = _possible(qe, fits_e, inv, obs_s, margin)
     out = []
-    for P, N, fits, possible, g in ((ps, ns, fits_s, possible_s, None if graphs is None else graphs[0]),
-                                    (qe, ne, fits_e, possible_e, None if graphs is None else graphs[1])):
+    for i, (P, N, fits, possible) in enumerate(((ps, ns, fits_s, possible_s), (qe, ne, fits_e, possible_e))):
+        g = None if graphs is None else graphs[i]
         allowed = np.where(fits.any(1, keepdims=True), fits, True if possible is None else possible)
         lab = np.where(fits.sum(1) == 1, np.argmax(fits, 1), -1)
         if g is not None:
+            if colors is not None:
+                g = _cut_colour_edges(g, colors[i], fits.sum(1) > 1, delta_e)
             # per label, the graph over the points allowed that label (an explained point is allowed its
             # own): its components prune the sources, its paths carry them
             within = [_restrict(g, allowed[:, label]) for label in range(allowed.shape[1])]
@@ -139,6 +148,18 @@ def _possible(points: np.ndarray, fits: np.ndarray, to_other: list[np.ndarray], 
         free, occ = visibility_votes(transform_points(T, points[none]), other_obs, margin)
         possible[none, label] = ~((free >= 2) & (free > occ))
     return possible
+
+
+def _cut_colour_edges(graph: csr_matrix, colors: np.ndarray, ambiguous: np.ndarray,
+                      delta_e: float) -> csr_matrix:
+    """The (n, n) graph without its edges between two `ambiguous` (n,) bool points whose colours (n, 3) in
+    [0, 1] differ by more than delta_e CIELAB units."""
+    from skimage.color import rgb2lab
+
+    lab = rgb2lab(np.asarray(colors, float).reshape(-1, 1, 3)).reshape(-1, 3)
+    g = graph.tocoo()
+    keep = ~(ambiguous[g.row] & ambiguous[g.col] & (np.linalg.norm(lab[g.row] - lab[g.col], axis=1) > delta_e))
+    return coo_matrix((g.data[keep], (g.row[keep], g.col[keep])), shape=graph.shape).tocsr()
 
 
 def _erode(graph: csr_matrix, lab: np.ndarray, rings: int = 5, frac: float = 0.75,

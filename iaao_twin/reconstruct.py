@@ -254,7 +254,8 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                                                  2.0 * voxel) for d in (data["start"], data["end"]))
         lab_s, lab_e = part_labels.assign_labels(
             S.points, S.normals, Q, Qn, motions, tau, graphs=graphs,
-            visibility=(data["start"].images, data["end"].images, np.linalg.inv(G), margin))
+            visibility=(data["start"].images, data["end"].images, np.linalg.inv(G), margin),
+            colors=(S.colors, E.colors))
         for k, p in enumerate(found, start=1):
             # a part is known by the inliers it was found with: if the labels gave it no point of a state
             # (its points explained by other motions too, seen on 179's small part), those inliers stand in

@@ -133,3 +133,31 @@ def test_a_smooth_patch_no_motion_explains_takes_one_moving_label_and_the_base_k
     # a label not allowed for a point is not given to it
     allowed[5 * 20 + 12, 1] = False
     assert part_labels._patch_vote(graph, normals, lab, free, allowed)[5 * 20 + 12] == 2
+
+
+def test_a_part_sliding_along_itself_stops_at_its_colour_edge():
+    # a grey blade (columns 0-14) that slid 6 columns out of a red handle (columns 15-59), both one plate
+    # at z=0: the end state lacks the blade's first 6 columns, so those fit the slide only, the handle's
+    # last 6 fit staying put only, and every column between fits both. Along the graph alone the two
+    # labels meet half-way (column ~30); the colour edge stops them at column 15
+    H, W, step = 10, 60, 0.01
+    rr, cc = np.mgrid[0:H, 0:W]
+    ps = np.c_[cc.ravel() * step, rr.ravel() * step, np.zeros(H * W)]
+    n = len(ps)
+    samples = gs.PixelSamples(points=ps.astype(np.float32), colors=np.zeros((n, 3), np.float32),
+                              normals=np.tile([0, 0, 1.0], (n, 1)).astype(np.float32),
+                              footprint=np.full(n, step, np.float32), view=np.zeros(n, np.int32),
+                              pixel=np.arange(n))
+    g = part_labels.surface_graph(samples, np.arange(n), ps, (1, H, W), max_edge=1.5 * step)
+    col = cc.ravel()
+    kept = col >= 6
+    qe, up = ps[kept], np.tile([0.0, 0.0, 1.0], (n, 1))
+    slide = np.eye(4)
+    slide[0, 3] = 6 * step
+    colors = np.where((col < 15)[:, None], [0.5, 0.5, 0.5], [0.8, 0.1, 0.1])
+    args = (ps, up, qe, up[kept], [np.eye(4), slide], 0.4 * step)
+    graphs = (g, g[kept][:, kept])
+    plain, _ = part_labels.assign_labels(*args, graphs=graphs)
+    assert (plain[col < 25] == 1).all() and (plain[col > 35] == 0).all()
+    cut, _ = part_labels.assign_labels(*args, graphs=graphs, colors=(colors, colors[kept]))
+    assert (cut[col < 15] == 1).all() and (cut[col >= 15] == 0).all()
