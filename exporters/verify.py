@@ -17,6 +17,7 @@ from iaao_twin.errors import UserError
 from iaao_twin.evaluate import match_joints
 from iaao_twin.fsutil import read_json, write_json
 from iaao_twin.joints import Joint
+from iaao_twin.metrics import allowed_missing
 from iaao_twin.twin_format import load_twin
 
 from .settings import VerifyConfig
@@ -161,6 +162,14 @@ def urdf_motions(capture_dir: Path, gt_joints: list[Joint]) -> dict[str, np.ndar
     return out
 
 
+def _gt_mesh(gt_dir: Path, record: dict):
+    """A GT joint's child mesh at the start state, or None when gt.json names none."""
+    import trimesh
+
+    path = gt_dir / record["mesh_start"] if record.get("mesh_start") else None
+    return trimesh.load(path, force="mesh") if path is not None and path.is_file() else None
+
+
 def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, extent: float) -> dict:
     """Match twin joints to moving GT joints (same type, least summed axis, pivot and motion errors, as
     `iaao-twin evaluate` does) and compare each child part's
@@ -170,7 +179,8 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
     import trimesh
 
     gt = read_json(gt_path, "ground-truth file")
-    gt_joints = [Joint.from_dict(jd) for jd in gt.get("joints", []) if jd.get("moving", True)]
+    gt_records = [jd for jd in gt.get("joints", []) if jd.get("moving", True)]
+    gt_joints = [Joint.from_dict(jd) for jd in gt_records]
     from_urdf = urdf_motions(gt_path.parent.parent, gt_joints)
     # a GT joint's child moves with its parent link's joints too (a screw: a turn on a slide's helper link)
     by_child = {g.child: g for g in gt_joints}
@@ -202,11 +212,17 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
                      "axis_angle_deg": _axis_angle_deg(j.direction, g.direction),
                      "rotation_error_deg": rot, "centroid_error": trans,
                      "pass": bool(rot <= GT_ROTATION_TOL_DEG and trans <= GT_TRANSLATION_TOL_REL * extent)})
+    # a part that moves at most 5 degrees or 2 % of the object (a button), or whose motion maps it onto
+    # itself (a wheel spinning), may go undetected: it is listed, and only another missing part fails
+    allowed = {q: allowed_missing(gt_joints[q], _gt_mesh(gt_path.parent, gt_records[q]), extent)
+               for q in missing}
+    missing = [q for q in missing if allowed[q] is None]
     return {"rotation_tolerance_deg": GT_ROTATION_TOL_DEG,
             "centroid_tolerance": GT_TRANSLATION_TOL_REL * extent, "joints": rows,
             "missing_gt_joints": [gt_joints[q].name for q in missing],
+            "allowed_missing_gt_joints": {gt_joints[q].name: why for q, why in allowed.items() if why},
             "extra_twin_joints": [twin.joints[p].name for p in extra],
-            "pass": bool(rows) and all(r["pass"] for r in rows) and not missing and not extra}
+            "pass": all(r["pass"] for r in rows) and not missing and not extra}
 
 
 def _write_json_atomic(path: Path, data: dict) -> None:

@@ -68,13 +68,13 @@ def _run_chain(args: argparse.Namespace, cap: Path, twin: Path, times: dict[str,
 def report(out: Path, result: dict[str, Any], times: dict[str, float]) -> str:
     """The short table the demo prints."""
     from .bench import verify_summary
-    from .evaluate import LABELS, text_table
+    from .evaluate import LABELS, missing_label, text_table
     from .fsutil import read_json
 
     twin = out / "twin"
     rows = [[j["gt"], j["type"], j["pred"], j["axis_ang"], j["axis_pos"], j["part_motion"],
              "deg" if j["type"] == "revolute" else "units", j["cd_m"]] for j in result["joints"]]
-    rows += [[m["gt"], m["type"], "MISSING", None, None, None, None, None] for m in result["missing"]]
+    rows += [[m["gt"], m["type"], missing_label(m), None, None, None, None, None] for m in result["missing"]]
     rows += [["(none: extra)", x["type"], x["pred"], None, None, None, None, None] for x in result["extra"]]
     s = result["summary"]
     v = verify_summary(read_json(twin / "verify.json")) if (twin / "verify.json").is_file() else None

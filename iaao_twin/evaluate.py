@@ -5,6 +5,9 @@ listed as not observed). Predicted joints are matched to them over assignments o
 minimise the sum of Axis Ang + Axis Pos + Part Motion (the Hungarian algorithm gives the same optimum as
 trying every permutation, without the factorial cost on objects with many joints). GT joints left without
 a prediction are "missing", predictions left without a GT joint are "extra": both are reported, never dropped.
+A missing joint is "allowed" (`n_missing_allowed`) when its part moves no more than 5 degrees or 2 % of the
+object's bounding-box diagonal (GT, start state): "small", a button the accuracy target lets go undetected;
+or when its motion maps the part onto itself: "symmetric", a wheel spinning on its axle (metrics.allowed_missing).
 
 Chamfer distances, at the start state: CD-s = the predicted static part(s) (the base and every part that is
 no joint's child) vs GT start_static; CD-m = a matched joint's child part vs the GT moving part of that
@@ -27,7 +30,7 @@ from scipy.optimize import linear_sum_assignment
 from .errors import UserError
 from .fsutil import read_json, write_json
 from .joints import Joint
-from .metrics import CD_SAMPLES, chamfer_distance, joint_errors, rotation_geodesic_deg
+from .metrics import CD_SAMPLES, allowed_missing, chamfer_distance, joint_errors, rotation_geodesic_deg
 from .twin_format import Twin, load_twin
 
 SUMMARY_KEYS = ("axis_ang", "axis_pos", "part_motion", "cd_s", "cd_m", "cd_w")
@@ -177,9 +180,11 @@ def evaluate(twin_dir: Path, gt_dir: Path, n_samples: int = CD_SAMPLES, seed: in
     child_ids = {j.child for j in twin.joints}
     static = _concat([m for pid, m in pred_meshes.items() if pid not in child_ids])
     cd_s = _cd(static, gt_static, n_samples, seed, "CD-s", notes)
-    cd_w = _cd(_concat([m for pid, m in pred_meshes.items() if twin.part(pid).mesh]),
-               _concat([gt_static, *gt_meshes.values()]),
+    gt_whole = _concat([gt_static, *gt_meshes.values()])
+    cd_w = _cd(_concat([m for pid, m in pred_meshes.items() if twin.part(pid).mesh]), gt_whole,
                n_samples, seed, "CD-w", notes)
+    diagonal = float(np.linalg.norm(np.ptp(gt_whole.vertices, axis=0))) if gt_whole is not None else 0.0
+    allowed = {g: allowed_missing(gt_moving[g], gt_meshes.get(gt_moving[g].name), diagonal) for g in missing}
 
     summary = {
         "axis_ang": _mean([r["axis_ang"] for r in joint_rows]),
@@ -187,7 +192,8 @@ def evaluate(twin_dir: Path, gt_dir: Path, n_samples: int = CD_SAMPLES, seed: in
         "part_motion": _mean([r["part_motion"] for r in joint_rows]),
         "cd_s": cd_s, "cd_m": _mean([r["cd_m"] for r in joint_rows]), "cd_w": cd_w,
         "n_gt_moving": len(gt_moving), "n_pred": len(twin.joints), "n_matched": len(pairs),
-        "n_missing": len(missing), "n_extra": len(extra),
+        "n_missing": len(missing), "n_missing_allowed": sum(a is not None for a in allowed.values()),
+        "n_extra": len(extra),
     }
     result = {
         "twin": str(twin_dir.absolute()), "gt": str(gt_dir.absolute()),
@@ -197,8 +203,8 @@ def evaluate(twin_dir: Path, gt_dir: Path, n_samples: int = CD_SAMPLES, seed: in
                   "object units (prismatic)", "cd": "x1000 squared L2, object units"},
         "summary": summary,
         "joints": joint_rows,
-        "missing": [{"gt": gt_moving[g].name, "type": gt_moving[g].type, "label": gt_moving[g].label}
-                    for g in missing],
+        "missing": [{"gt": gt_moving[g].name, "type": gt_moving[g].type, "label": gt_moving[g].label,
+                     "allowed": allowed[g]} for g in missing],
         "extra": [{"pred": twin.joints[p].name, "type": twin.joints[p].type, "child": twin.joints[p].child,
                    "confidence": twin.joints[p].confidence} for p in extra],
         "not_observed": [{"gt": j.name, "type": j.type, "label": j.label} for j in gt_still],
@@ -230,11 +236,16 @@ def text_table(headers: list[str], rows: list[list[Any]]) -> str:
     return "\n".join([line(headers), line(["-" * w for w in widths]), *(line(r) for r in cells)])
 
 
+def missing_label(missing: dict[str, Any]) -> str:
+    """The printed "predicted" cell of a missing GT joint: MISSING, or why it is allowed."""
+    return f"missing ({missing['allowed']}, allowed)" if missing["allowed"] else "MISSING"
+
+
 def format_result(result: dict[str, Any]) -> str:
     """The printed report: one row per GT joint (matched or missing), extra joints, then the summary."""
     rows = [[r["gt"], r["type"], r["pred"], r["axis_ang"], r["axis_pos"], r["part_motion"], r["cd_m"]]
             for r in result["joints"]]
-    rows += [[m["gt"], m["type"], "MISSING", None, None, None, None] for m in result["missing"]]
+    rows += [[m["gt"], m["type"], missing_label(m), None, None, None, None] for m in result["missing"]]
     rows += [["(extra)", x["type"], x["pred"], None, None, None, None] for x in result["extra"]]
     rows += [[n["gt"], n["type"], "not observed (did not move)", None, None, None, None]
              for n in result["not_observed"]]
@@ -243,7 +254,8 @@ def format_result(result: dict[str, Any]) -> str:
            "",
            text_table(["", *[LABELS[k] for k in SUMMARY_KEYS]],
                       [["mean", *[s[k] for k in SUMMARY_KEYS]]]),
-           f"joints: {s['n_matched']} matched of {s['n_gt_moving']} moving in GT, {s['n_missing']} missing, "
+           f"joints: {s['n_matched']} matched of {s['n_gt_moving']} moving in GT, {s['n_missing']} missing "
+           f"({s['n_missing_allowed']} of them allowed: small or symmetric), "
            f"{s['n_extra']} extra",
            "global motion end->start: rotation error {rot_err_deg:.3f} deg, translation error {trans_err:.4f} "
            "units, scale {scale:.4f}".format(**result["global_motion"]),

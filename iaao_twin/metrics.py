@@ -28,6 +28,11 @@ PARALLEL_EPS = 1e-6  # |d1 x d2| below this: the lines are parallel (DESIGN.md)
 AXIS_POS_SCALE = 10.0  # Axis Pos is reported in units of 0.1
 CD_SCALE = 1000.0  # Chamfer distance is reported x1000
 CD_SAMPLES = 10_000  # points sampled per mesh
+# the accuracy target's floor: a part that moves more than 5 degrees or 2 % of the object's size must be
+# found; below it (buttons, keys) it may go undetected, but never come out as a wrong joint (allowed_missing)
+FLOOR_DEG = 5.0
+FLOOR_REL = 0.02
+SYMMETRY_RATIO = 1.5  # see maps_onto_itself
 
 
 def _unit(v: np.ndarray, what: str) -> np.ndarray:
@@ -88,6 +93,43 @@ def part_motion_error(pred: Joint, gt: Joint) -> float:
         return rotation_geodesic_deg(relative_rotation(pred.direction, dp), relative_rotation(gt.direction, dg))
     # translation vectors, so a flipped axis with a negated value is no error
     return float(np.linalg.norm(dp * _unit(pred.direction, "pred") - dg * _unit(gt.direction, "gt")))
+
+
+def below_floor(joint: Joint, object_diagonal: float) -> bool:
+    """Whether `joint` moves start -> end by at most FLOOR_DEG degrees (revolute) or FLOOR_REL x
+    `object_diagonal` (prismatic): a part the accuracy target allows to go undetected."""
+    delta = abs(joint.value_end - joint.value_start)
+    if joint.type == "revolute":
+        return bool(np.degrees(delta) <= FLOOR_DEG)
+    return bool(delta <= FLOOR_REL * object_diagonal)
+
+
+def maps_onto_itself(joint: Joint, mesh: trimesh.Trimesh, n: int = 5000, seed: int = 0) -> bool:
+    """Whether `joint`'s own start -> end motion leaves its part `mesh` (start state) on its own surface: a
+    wheel spinning on its axle, a round cap turning about its own axis. Samples of the surface, moved, lie
+    no farther from the samples than a second, independent sample does (within SYMMETRY_RATIO); on 179,
+    3763, 101773, 102442, 12428, 41083 and 45940 the self-mapping turns gave 0.98-1.03, every other joint
+    1.66 or more (a button pressed 1.7 mm into its hole), a drawer sliding along itself 4.0."""
+    pts = sample_surface(mesh, n, seed)
+    delta = joint.value_end - joint.value_start
+    if joint.type == "revolute":
+        R = relative_rotation(joint.direction, delta)
+        moved = (pts - joint.origin) @ R.T + joint.origin
+    else:
+        moved = pts + delta * _unit(joint.direction, "direction")
+    tree = cKDTree(pts)
+    floor = tree.query(sample_surface(mesh, n, seed + 1))[0].mean()
+    return bool(tree.query(moved)[0].mean() <= SYMMETRY_RATIO * floor)
+
+
+def allowed_missing(joint: Joint, mesh: trimesh.Trimesh | None, object_diagonal: float) -> str | None:
+    """Why a GT joint may go undetected: "small" (below_floor), "symmetric" (maps_onto_itself: its surface
+    ends where it began, so the motion shows in colour at most), or None: a part the twin must have."""
+    if below_floor(joint, object_diagonal):
+        return "small"
+    if mesh is not None and len(mesh.faces) and maps_onto_itself(joint, mesh):
+        return "symmetric"
+    return None
 
 
 @dataclass

@@ -75,7 +75,7 @@ def test_verify_summary():
 
 def _fake_run(obj, seed, axis, ok=True):
     m = {"axis_ang": axis, "axis_pos": 0.01, "part_motion": 0.2, "cd_s": 1.0, "cd_m": 0.5, "cd_w": 0.8,
-         "n_gt_moving": 1, "n_pred": 1, "n_matched": 1, "n_missing": 0, "n_extra": 0}
+         "n_gt_moving": 1, "n_pred": 1, "n_matched": 1, "n_missing": 0, "n_missing_allowed": 0, "n_extra": 0}
     return {"object": obj, "source": obj, "variant": "clean", "seed": seed, "run_id": f"{obj}-clean-s{seed}",
             "status": "ok" if ok else "failed", "metrics": m if ok else None,
             "joints": [{"gt": "j0", "type": "revolute", "pred": "p0", "axis_ang": axis, "axis_pos": 0.01,

@@ -106,13 +106,32 @@ def test_missing_and_extra_joints_are_reported(tmp_path):
     r = evaluate(twin, gt)
     s = r["summary"]
     assert (s["n_matched"], s["n_missing"], s["n_extra"]) == (1, 1, 1)
-    assert r["missing"] == [{"gt": "drawer_slide", "type": "prismatic", "label": "drawer"}]
+    assert r["missing"] == [{"gt": "drawer_slide", "type": "prismatic", "label": "drawer", "allowed": None}]
+    assert s["n_missing_allowed"] == 0
     assert r["extra"][0]["pred"] == "ghost" and r["extra"][0]["child"] == "knob"
     # the door is matched to the hinge, not to the ghost: zero error
     assert r["joints"][0]["pred"] == "door_hinge" and r["joints"][0]["axis_ang"] == pytest.approx(0.0)
     assert s["cd_s"] > 0.1  # the drawer sits in the predicted static part
     text = format_result(r)
     assert "MISSING" in text and "ghost" in text and "not observed" in text
+
+
+def test_a_missed_part_that_barely_moves_or_maps_onto_itself_is_allowed(tmp_path):
+    # the object's diagonal is about 1.08, so the floor is 0.0216 units or 5 degrees
+    button = _copy(SLIDE, name="button", value_end=0.02, label="button")
+    nudged = _copy(HINGE, name="nudged", value_end=np.radians(4.9))
+    wheel = trimesh.creation.cylinder(radius=0.1, height=0.05, sections=64)
+    spin = Joint("spin", "revolute", "base", "wheel", [0, 0, 0], [0, 0, 1], 0.0, 1.3, (0, 7), label="wheel")
+    gt = write_gt(tmp_path, moving=(HINGE, button, nudged, spin), meshes=(DOOR, DRAWER, DOOR, wheel))
+    twin = write_twin(tmp_path, [], {"base": trimesh.util.concatenate([BODY, DOOR, DRAWER])})
+    r = evaluate(twin, gt)
+    assert [(m["gt"], m["allowed"]) for m in r["missing"]] == [("door_hinge", None), ("button", "small"),
+                                                               ("nudged", "small"), ("spin", "symmetric")]
+    assert (r["summary"]["n_missing"], r["summary"]["n_missing_allowed"]) == (4, 3)
+    assert "missing (small, allowed)" in format_result(r)
+    # the same button pushed 0.03 must be found
+    pushed = write_gt(tmp_path / "b", moving=(_copy(button, value_end=0.03),), meshes=(DRAWER,))
+    assert evaluate(twin, pushed)["summary"]["n_missing_allowed"] == 0
 
 
 def test_wrong_type_is_missing_plus_extra(tmp_path):

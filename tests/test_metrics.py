@@ -9,8 +9,9 @@ from scipy.spatial.transform import Rotation
 
 from iaao_twin.evaluate import match_joints
 from iaao_twin.joints import Joint
-from iaao_twin.metrics import (axis_angle_deg, axis_position, chamfer_distance, chamfer_points, joint_errors,
-                               line_distance, part_motion_error, rotation_geodesic_deg)
+from iaao_twin.metrics import (allowed_missing, axis_angle_deg, axis_position, chamfer_distance, chamfer_points,
+                               joint_errors, line_distance, maps_onto_itself, part_motion_error,
+                               rotation_geodesic_deg)
 
 
 def _rev(name, o, d, v0, v1):
@@ -185,3 +186,26 @@ def test_matching_recovers_a_permutation_of_two_doors():
     pred = [_rev("b", [1.001, 0, 0], [0, 0.01, 1], 0, -0.79), _rev("a", [0, 0.002, 0], [0, 0, 1], 0, 1.01)]
     pairs, missing, extra = match_joints(pred, gt)
     assert pairs == [(1, 0), (0, 1)] and missing == [] and extra == []
+
+
+def test_a_turn_maps_a_wheel_onto_itself_but_not_a_box():
+    wheel = trimesh.creation.cylinder(radius=0.1, height=0.05, sections=64,
+                                      transform=trimesh.transformations.translation_matrix([0.3, 0.2, 0.1]))
+    spin = Joint("spin", "revolute", "base", "wheel", [0.3, 0.2, 0.0], [0, 0, 1], 0.0, 1.3, (0, 7))
+    assert maps_onto_itself(spin, wheel)
+    # the same turn about an axis off the wheel's centre moves it, and so does a roll about its diameter
+    assert not maps_onto_itself(Joint.from_dict({**spin.to_dict(), "axis": {"origin": [0.32, 0.2, 0.0],
+                                                                            "direction": [0, 0, 1]}}), wheel)
+    assert not maps_onto_itself(Joint.from_dict({**spin.to_dict(), "axis": {"origin": [0.3, 0.2, 0.1],
+                                                                            "direction": [1, 0, 0]}}), wheel)
+    box = trimesh.creation.box(extents=[0.2, 0.1, 0.05])
+    turn = Joint("turn", "revolute", "base", "box", [0, 0, 0], [0, 0, 1], 0.0, 0.5, (0, 4))
+    assert not maps_onto_itself(turn, box)
+    # a box turned half round does map onto itself, and a slide along a long bar does not
+    assert maps_onto_itself(Joint.from_dict({**turn.to_dict(), "value_end": np.pi}), box)
+    bar = trimesh.creation.box(extents=[1.0, 0.05, 0.05])
+    assert not maps_onto_itself(Joint("slide", "prismatic", "base", "bar", [0, 0, 0], [1, 0, 0], 0.0, 0.2,
+                                      (0, 1)), bar)
+    assert allowed_missing(spin, wheel, 1.0) == "symmetric"
+    assert allowed_missing(Joint.from_dict({**spin.to_dict(), "value_end": 0.05}), wheel, 1.0) == "small"
+    assert allowed_missing(turn, box, 1.0) is None

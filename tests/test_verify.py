@@ -180,3 +180,24 @@ def test_ground_truth_of_a_screw_composes_the_slide_and_the_turn(shared_assets, 
     r = verify(VerifyConfig(twin=twin, capture=cap, progress=False))
     rows = r["ground_truth"]["joints"]
     assert len(rows) == 2 and all(row["pass"] and row["centroid_error"] < 1e-6 for row in rows)
+
+
+def test_ground_truth_lets_only_a_small_part_go_undetected(cabinet_capture, gt_twin, tmp_path):
+    # the accuracy target lets a part that moves at most 5 degrees or 2 % of the object (a button) go
+    # undetected: give the capture's GT a button the twin lacks, pushed 0.005 units, then 0.3
+    cap = tmp_path / "capture"
+    shutil.copytree(cabinet_capture, cap)
+    gt_file = cap / "gt" / "gt.json"
+    gt = json.loads(gt_file.read_text())
+    drawer = next(j for j in gt["joints"] if j["type"] == "prismatic")
+    button = {k: v for k, v in drawer.items() if not k.startswith("mesh")}
+    button.update(name="button", child="button", label="button")
+    gt["joints"].append(button)
+    for push, small in ((0.005, True), (0.3, False)):
+        button["value_end"] = button["value_start"] + push
+        gt_file.write_text(json.dumps(gt))
+        g = verify(VerifyConfig(twin=gt_twin, capture=cap, progress=False))["ground_truth"]
+        assert g["pass"] is small
+        assert (g["allowed_missing_gt_joints"], g["missing_gt_joints"]) == \
+            (({"button": "small"}, []) if small else ({}, ["button"]))
+        assert all(row["pass"] for row in g["joints"]) and len(g["joints"]) == 2
