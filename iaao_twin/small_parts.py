@@ -12,8 +12,9 @@ neighbourhood, their ridge being thin against the voxel.
 So, after the labels, the base points of each state that the other state's cameras saw (visibility_votes)
 but whose surface is not there at this tolerance are clustered, and each small cluster's neighbourhood gets
 a local rigid motion: turns about the vertical and the neighbourhood's principal axes through its centre,
-refined by ICP against the other state's base points around it. It is a part when that motion puts clearly
-more of the neighbourhood on the other state's surface than staying put does, both ways, and it turns by
+refined by ICP against the other state's base points around it, and the best one's half-turn partner (a
+twin-wheel caster nearly matches itself turned half round about its wheels). It is a part when that motion
+puts clearly more of the neighbourhood on the other state's surface than staying put does, both ways, and it turns by
 more than `min_turn_deg`; slides are not taken (a keyboard's keys slid by one key pitch fit better than
 staying put: 7619, a 0.046-unit slide across its keys' travel, 90 degrees off). Flagged points where nothing moved
 (depth noise, the seam of a one-state surface) have no such motion: staying put already explains their
@@ -140,11 +141,39 @@ def local_motion(P, Pn, Q, Qn, tree_q: cKDTree, Qr, Qrn, tree_r: cKDTree, c_s, c
     for dist in (3.0 * tau, 1.5 * tau):
         x = icp_params(P, Pn, Qr, Qrn, _slide, x, max_dist=dist, iters=20, tree=tree_r)
     fits.append((_share(_slide(x), P, Pn, tree_q, Qn, tau, cfg.min_cos), _slide(x)))
+    if gravity:
+        H = _half_turn(max(fits, key=lambda f: f[0])[1], P, Pn, Qr, Qrn, tree_r, voxel, cfg)
+        fits.append((_share(H, P, Pn, tree_q, Qn, tau, cfg.min_cos), H))
     # near ties go to the smallest turn: a round button pressed in by a voxel is as well explained turned
     # about its own axis and tilted (102442: 35 degrees, 0.64 of its neighbourhood; 7 degrees from staying
     # put, 0.66), and that would be a wrong joint
     best = max(s for s, _ in fits)
     return min((f for f in fits if f[0] >= best - cfg.tie), key=lambda f: rotation_angle_deg(f[1]))[1]
+
+
+def _half_turn(T: np.ndarray, P, Pn, Qr, Qrn, tree_r: cKDTree, voxel: float, cfg: SmallPartsConfig,
+               shifts: int = 3) -> np.ndarray:
+    """T's half-turn partner (4, 4): the turn about the vertical by T's heading plus 180 degrees that moves
+    the centre of the neighbourhood P (n, 3), normals Pn, as T does, shifted horizontally by the best of
+    (2 shifts + 1)^2 offsets a voxel apart (a coarse count on Qr (k, 3), normals Qrn, tree_r over Qr), then
+    refined by ICP. A twin-wheel caster nearly matches itself turned half round about its wheels' centre,
+    not about its stem, and the local search can settle 180 degrees from the true turn (179 clean: two of
+    its five casters, 0.63 and 0.53 of their neighbourhoods on the end surface, their partners 0.69 and
+    0.66, within 2 and 5 degrees of the true turns)."""
+    R = T[:3, :3]
+    c = P.mean(0)
+    yaw = np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
+    H = part_motion.rotation_about(np.array([0.0, 0.0, 1.0]), c, yaw + np.pi)
+    H[:3, 3] += transform_points(T, c[None])[0] - c
+    grid = np.stack([H] * (2 * shifts + 1) ** 2)
+    d = np.arange(-shifts, shifts + 1) * voxel
+    grid[:, 0, 3] += np.repeat(d, len(d))
+    grid[:, 1, 3] += np.tile(d, len(d))
+    tau = cfg.tau_voxels * voxel
+    H = grid[int(np.argmax(part_motion.coarse_scores(list(grid), P, Pn, tree_r, Qrn, 2.0 * tau)))]
+    for dist in (3.0 * tau, 1.5 * tau):
+        H = icp(P, Pn, Qr, Qrn, H, max_dist=dist, iters=20, tree=tree_r)
+    return H
 
 
 def _slide(x: np.ndarray) -> np.ndarray:

@@ -69,3 +69,28 @@ def test_a_handle_swivelling_by_a_voxel_or_two_is_a_small_part():
 def test_nothing_turned_or_too_little_turned_is_no_part():
     assert _find(0.0)[0] == []
     assert _find(3.0)[0] == []
+
+
+def test_a_twin_wheel_caster_found_half_round_is_turned_back():
+    # two wheels on an axle, symmetric by a half turn about the vertical through their centre, under a
+    # stem off that centre: the true swivel about the stem and the swivel plus a half turn about the
+    # wheels' centre put the wheels in the same place, and only the stem and fork tell them apart
+    from scipy.spatial import cKDTree
+
+    from iaao_twin.small_parts import SmallPartsConfig, _half_turn
+
+    stem = np.array([0.0, 0.0, 0.1])
+    wheels_at = np.array([0.03, 0.0, 0.03])
+    tf = trimesh.transformations
+    wheels = [trimesh.creation.cylinder(radius=0.03, height=0.02, transform=tf.translation_matrix(
+        wheels_at + [0.0, y, 0.0]) @ tf.rotation_matrix(np.pi / 2, [1, 0, 0])) for y in (-0.025, 0.025)]
+    caster = wheels + [box_between((-0.01, -0.01, 0.07), (0.01, 0.01, 0.1)),  # the stem
+                       box_between((-0.01, -0.04, 0.06), (0.04, 0.04, 0.07))]  # the fork's top
+    true = rotation_about(np.array([0.0, 0.0, 1.0]), stem, np.radians(70.0))
+    rng = np.random.default_rng(0)
+    P, Pn = surface_samples(caster, 3000, rng)
+    Q, Qn = surface_samples([m.copy().apply_transform(true) for m in caster], 3000, rng)
+    half_round = true @ rotation_about(np.array([0.0, 0.0, 1.0]), wheels_at, np.pi)
+    H = _half_turn(half_round, P, Pn, Q, Qn, cKDTree(Q), 0.005, SmallPartsConfig())
+    assert rotation_angle_deg(H @ np.linalg.inv(true)) < 2.0
+    assert np.linalg.norm(transform_points(H, stem[None])[0] - transform_points(true, stem[None])[0]) < 0.005
