@@ -117,7 +117,7 @@ def local_motion(P, Pn, Q, Qn, tree_q: cKDTree, Qr, Qrn, tree_r: cKDTree, c_s, c
     family of turns (_turns; c_s, c_e (3,) the centres of the changed points in each state) its best by a
     coarse count and its best `apart_deg` or more from that (a twin-wheel caster turned half round nearly
     matches itself); each refined by ICP onto the other state's points around it (Qr (k, 3), normals Qrn,
-    tree_r over Qr)."""
+    tree_r over Qr); with gravity, also the best fit's half-turn partner (_half_turn)."""
     tau = cfg.tau_voxels * voxel
     angles = np.deg2rad(np.arange(cfg.angle_step_deg, 360.0, cfg.angle_step_deg))
     starts = [np.eye(4)]
