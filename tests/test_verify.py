@@ -182,7 +182,7 @@ def test_ground_truth_of_a_screw_composes_the_slide_and_the_turn(shared_assets, 
     assert len(rows) == 2 and all(row["pass"] and row["centroid_error"] < 1e-6 for row in rows)
 
 
-def test_ground_truth_lets_only_a_small_part_go_undetected(cabinet_capture, gt_twin, tmp_path):
+def test_ground_truth_lets_only_a_small_part_go_undetected(cabinet_capture, gt_twin, tmp_path, capsys):
     # the accuracy target lets a part that moves at most 5 degrees or 2 % of the object (a button) go
     # undetected: give the capture's GT a button the twin lacks, pushed 0.005 units, then 0.3
     cap = tmp_path / "capture"
@@ -201,3 +201,6 @@ def test_ground_truth_lets_only_a_small_part_go_undetected(cabinet_capture, gt_t
         assert (g["allowed_missing_gt_joints"], g["missing_gt_joints"]) == \
             (({"button": "small"}, []) if small else ({}, ["button"]))
         assert all(row["pass"] for row in g["joints"]) and len(g["joints"]) == 2
+    # the command says which GT joint is missing
+    assert main(["verify", str(gt_twin), "--capture", str(cap)]) == 1
+    assert "ground truth missing: button" in capsys.readouterr().out
