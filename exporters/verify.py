@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 
 from iaao_twin import __version__
 from iaao_twin.errors import UserError
-from iaao_twin.evaluate import match_joints
+from iaao_twin.evaluate import load_mesh, match_joints
 from iaao_twin.fsutil import read_json, write_json
 from iaao_twin.joints import Joint
 from iaao_twin.metrics import allowed_missing
@@ -162,14 +162,6 @@ def urdf_motions(capture_dir: Path, gt_joints: list[Joint]) -> dict[str, np.ndar
     return out
 
 
-def _gt_mesh(gt_dir: Path, record: dict):
-    """A GT joint's child mesh at the start state, or None when gt.json names none."""
-    import trimesh
-
-    path = gt_dir / record["mesh_start"] if record.get("mesh_start") else None
-    return trimesh.load(path, force="mesh") if path is not None and path.is_file() else None
-
-
 def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, extent: float) -> dict:
     """Match twin joints to moving GT joints (same type, least summed axis, pivot and motion errors, as
     `iaao-twin evaluate` does) and compare each child part's
@@ -214,8 +206,11 @@ def compare_ground_truth(twin_dir: Path, twin, meta: dict, m, gt_path: Path, ext
                      "pass": bool(rot <= GT_ROTATION_TOL_DEG and trans <= GT_TRANSLATION_TOL_REL * extent)})
     # a part that moves at most 5 degrees or 2 % of the object (a button), or whose motion maps it onto
     # itself (a wheel spinning), may go undetected: it is listed, and only another missing part fails
-    allowed = {q: allowed_missing(gt_joints[q], _gt_mesh(gt_path.parent, gt_records[q]), extent)
-               for q in missing}
+    def part_mesh(q: int):
+        path = gt_path.parent / gt_records[q].get("mesh_start", "")
+        return load_mesh(path) if gt_records[q].get("mesh_start") and path.is_file() else None
+
+    allowed = {q: allowed_missing(gt_joints[q], lambda q=q: part_mesh(q), extent) for q in missing}
     missing = [q for q in missing if allowed[q] is None]
     return {"rotation_tolerance_deg": GT_ROTATION_TOL_DEG,
             "centroid_tolerance": GT_TRANSLATION_TOL_REL * extent, "joints": rows,

@@ -463,9 +463,9 @@ def _joint_counts(rs: list[dict[str, Any]]) -> str:
     if not ms:
         return "–"
     # "−3 (2 allowed)": three GT joints missing, two of them small or symmetric (metrics.allowed_missing)
-    small = lambda m: f" ({m['n_missing_allowed']} allowed)" if m["n_missing_allowed"] else ""
+    allowed = lambda m: f" ({m['n_missing_allowed']} allowed)" if m["n_missing_allowed"] else ""
     return " / ".join(f"{m['n_matched']}/{m['n_gt_moving']}"
-                      + (f" −{m['n_missing']}{small(m)}" if m["n_missing"] else "")
+                      + (f" −{m['n_missing']}{allowed(m)}" if m["n_missing"] else "")
                       + (f" +{m['n_extra']}" if m["n_extra"] else "") for m in ms)
 
 

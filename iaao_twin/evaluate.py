@@ -184,7 +184,8 @@ def evaluate(twin_dir: Path, gt_dir: Path, n_samples: int = CD_SAMPLES, seed: in
     cd_w = _cd(_concat([m for pid, m in pred_meshes.items() if twin.part(pid).mesh]), gt_whole,
                n_samples, seed, "CD-w", notes)
     diagonal = float(np.linalg.norm(np.ptp(gt_whole.vertices, axis=0))) if gt_whole is not None else 0.0
-    allowed = {g: allowed_missing(gt_moving[g], gt_meshes.get(gt_moving[g].name), diagonal) for g in missing}
+    allowed = {g: allowed_missing(gt_moving[g], lambda g=g: gt_meshes.get(gt_moving[g].name), diagonal)
+               for g in missing}
 
     summary = {
         "axis_ang": _mean([r["axis_ang"] for r in joint_rows]),

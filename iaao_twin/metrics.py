@@ -15,6 +15,7 @@ Directions need not be unit length on input; they are normalised here.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -22,7 +23,7 @@ import trimesh
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from .joints import Joint
+from .joints import Joint, joint_transform, transform_points
 
 PARALLEL_EPS = 1e-6  # |d1 x d2| below this: the lines are parallel (DESIGN.md)
 AXIS_POS_SCALE = 10.0  # Axis Pos is reported in units of 0.1
@@ -111,22 +112,22 @@ def maps_onto_itself(joint: Joint, mesh: trimesh.Trimesh, n: int = 5000, seed: i
     3763, 101773, 102442, 12428, 41083 and 45940 the self-mapping turns gave 0.98-1.03, every other joint
     1.66 or more (a button pressed 1.7 mm into its hole), a drawer sliding along itself 4.0."""
     pts = sample_surface(mesh, n, seed)
-    delta = joint.value_end - joint.value_start
-    if joint.type == "revolute":
-        R = relative_rotation(joint.direction, delta)
-        moved = (pts - joint.origin) @ R.T + joint.origin
-    else:
-        moved = pts + delta * _unit(joint.direction, "direction")
+    moved = transform_points(joint_transform(joint.type, joint.origin, joint.direction,
+                                             joint.value_end - joint.value_start), pts)
     tree = cKDTree(pts)
     floor = tree.query(sample_surface(mesh, n, seed + 1))[0].mean()
     return bool(tree.query(moved)[0].mean() <= SYMMETRY_RATIO * floor)
 
 
-def allowed_missing(joint: Joint, mesh: trimesh.Trimesh | None, object_diagonal: float) -> str | None:
+def allowed_missing(joint: Joint, part_mesh: Callable[[], trimesh.Trimesh | None],
+                    object_diagonal: float) -> str | None:
     """Why a GT joint may go undetected: "small" (below_floor), "symmetric" (maps_onto_itself: its surface
-    ends where it began, so the motion shows in colour at most), or None: a part the twin must have."""
+    ends where it began, so the motion shows in colour at most), or None: a part the twin must have.
+    part_mesh() gives the joint's GT part at the start state, or None; it is called only for a joint that
+    is not small (a keyboard's 115 keys need no mesh)."""
     if below_floor(joint, object_diagonal):
         return "small"
+    mesh = part_mesh()
     if mesh is not None and len(mesh.faces) and maps_onto_itself(joint, mesh):
         return "symmetric"
     return None

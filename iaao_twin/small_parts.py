@@ -160,12 +160,7 @@ def _half_turn(T: np.ndarray, P, Pn, Qr, Qrn, tree_r: cKDTree, voxel: float, cfg
     not about its stem, and the local search can settle 180 degrees from the true turn (179 clean: two of
     its five casters, 0.63 and 0.53 of their neighbourhoods on the end surface, their partners 0.69 and
     0.66, within 2 and 5 degrees of the true turns)."""
-    R = T[:3, :3]
-    c = P.mean(0)
-    yaw = np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
-    H = part_motion.rotation_about(np.array([0.0, 0.0, 1.0]), c, yaw + np.pi)
-    H[:3, 3] += transform_points(T, c[None])[0] - c
-    grid = np.stack([H] * (2 * shifts + 1) ** 2)
+    grid = np.stack([_heading_turn(T, P.mean(0), np.pi)] * (2 * shifts + 1) ** 2)
     d = np.arange(-shifts, shifts + 1) * voxel
     grid[:, 0, 3] += np.repeat(d, len(d))
     grid[:, 1, 3] += np.tile(d, len(d))
@@ -174,6 +169,16 @@ def _half_turn(T: np.ndarray, P, Pn, Qr, Qrn, tree_r: cKDTree, voxel: float, cfg
     for dist in (3.0 * tau, 1.5 * tau):
         H = icp(P, Pn, Qr, Qrn, H, max_dist=dist, iters=20, tree=tree_r)
     return H
+
+
+def _heading_turn(T: np.ndarray, c: np.ndarray, extra: float = 0.0) -> np.ndarray:
+    """(4, 4) the turn about the vertical through c (3,) by the heading of T (4, 4) plus `extra` rad,
+    moved so that it carries c where T does."""
+    R = T[:3, :3]
+    heading = np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
+    V = part_motion.rotation_about(np.array([0.0, 0.0, 1.0]), c, heading + extra)
+    V[:3, 3] += transform_points(T, c[None])[0] - c
+    return V
 
 
 def _slide(x: np.ndarray) -> np.ndarray:
@@ -267,9 +272,7 @@ def _about_vertical(T: np.ndarray, P, Pn, Qr, Qrn, tree_r: cKDTree, tree_q: cKDT
     if np.linalg.norm(axis) < 1e-9 or np.degrees(np.arccos(min(1.0, abs(axis[2]) / np.linalg.norm(axis)))) \
             > cfg.vertical_deg:
         return T
-    yaw = np.arctan2(R[1, 0] - R[0, 1], R[0, 0] + R[1, 1])
-    V = part_motion.rotation_about(np.array([0.0, 0.0, 1.0]), c, yaw)
-    V[:3, 3] += transform_points(T, c[None])[0] - c
+    V = _heading_turn(T, c)
     tau = cfg.tau_voxels * voxel
     for dist in (3.0 * tau, 1.5 * tau):
         V = icp(P, Pn, Qr, Qrn, V, max_dist=dist, iters=20, tree=tree_r, yaw_only=True)

@@ -206,6 +206,7 @@ def test_a_turn_maps_a_wheel_onto_itself_but_not_a_box():
     bar = trimesh.creation.box(extents=[1.0, 0.05, 0.05])
     assert not maps_onto_itself(Joint("slide", "prismatic", "base", "bar", [0, 0, 0], [1, 0, 0], 0.0, 0.2,
                                       (0, 1)), bar)
-    assert allowed_missing(spin, wheel, 1.0) == "symmetric"
-    assert allowed_missing(Joint.from_dict({**spin.to_dict(), "value_end": 0.05}), wheel, 1.0) == "small"
-    assert allowed_missing(turn, box, 1.0) is None
+    assert allowed_missing(spin, lambda: wheel, 1.0) == "symmetric"
+    nudge = Joint.from_dict({**spin.to_dict(), "value_end": 0.05})
+    assert allowed_missing(nudge, lambda: wheel, 1.0) == "small"
+    assert allowed_missing(turn, lambda: box, 1.0) is None
