@@ -97,7 +97,17 @@ def _families(model: joint_fit.JointModel, rel: np.ndarray, centre: np.ndarray, 
 def snap_axis(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray,
               Qn: np.ndarray, voxel: float, up: np.ndarray, cfg: AxisSnapConfig = AxisSnapConfig(),
               tree: cKDTree | None = None) -> Snap | None:
-    """The part's motion refitted with its joint axis along gravity, or None when the free motion stays.
+    """The part's motion refitted with its joint axis along gravity, or None when the free motion stays
+    (refit_axis's refit, kept when it matches at least `cfg.keep` of the free motion's share)."""
+    snap = refit_axis(T, T_parent, P, Pn, Q, Qn, voxel, up, cfg, tree)
+    return snap if snap is not None and snap.matched_snap >= cfg.keep * snap.matched_free else None
+
+
+def refit_axis(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray,
+               Qn: np.ndarray, voxel: float, up: np.ndarray, cfg: AxisSnapConfig = AxisSnapConfig(),
+               tree: cKDTree | None = None) -> Snap | None:
+    """The best refit of the part's motion with its joint axis along gravity, kept or not; None when no
+    family lies within `cfg.max_tilt_deg` of the free fit.
 
     T, T_parent : (4, 4) start -> end motions (start world) of the part and of its parent; P, Pn (n, 3) the
     part's start points and normals; Q, Qn (m, 3) the end state's points and normals in the start world;
@@ -128,6 +138,6 @@ def snap_axis(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndarray
                            tree=tree)
         M = T_parent @ motion(x)
         f = matched(M)
-        if f >= cfg.keep * f_free and (best is None or f > best.matched_snap):
+        if best is None or f > best.matched_snap:
             best = Snap(M, kind, tilt, f_free, f)
     return best

@@ -49,6 +49,7 @@ class HingeSearch:
     score_before: float
     score_after: float
     pivot_shift: float
+    from_refit: bool = False  # the search started from the gravity-aligned refit (search_hinge_or_refit)
 
 
 def hinge_frame(T: np.ndarray, P: np.ndarray):
@@ -103,3 +104,28 @@ def search_hinge(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndar
     if f_after <= f_before:
         return None
     return HingeSearch(motion(x), f_before, f_after, float(np.hypot(x[0], x[1])))
+
+
+def search_hinge_or_refit(T: np.ndarray, T_refit: np.ndarray | None, T_parent: np.ndarray, P: np.ndarray,
+                          Pn: np.ndarray, Q: np.ndarray, Qn: np.ndarray, voxel: float,
+                          cfg: HingeSearchConfig = HingeSearchConfig(), tree: cKDTree | None = None,
+                          keep: float = 0.99) -> HingeSearch | None:
+    """search_hinge from the part's turn T (4, 4), and also from T_refit (4, 4), its turn refitted with the
+    axis along gravity that axis_snap did not keep (None: none). The refit's search wins when it scores
+    at least `keep` times T's (axis_snap's own rule, AxisSnapConfig.keep): the snap had compared two
+    shallow ICP optima (the misaligned oven's door: free 2.3 deg off horizontal, Tukey-weighted share
+    0.046 against the refit's 0.036; searched, 0.0712 against 0.0717, its axis then 0.17 deg off).
+    Returns the winning search, `from_refit` set when it is the refit's, or None when T stays."""
+    tree = tree if tree is not None else cKDTree(Q)
+    found = search_hinge(T, T_parent, P, Pn, Q, Qn, voxel, cfg, tree)
+    if T_refit is None:
+        return found
+    score = found.score_after if found else part_motion.surface_share(T, P, Pn, tree, Qn, 2.0 * voxel)
+    refit = search_hinge(T_refit, T_parent, P, Pn, Q, Qn, voxel, cfg, tree)
+    if refit is None:  # no pivot nor angle beats the refit itself
+        s = part_motion.surface_share(T_refit, P, Pn, tree, Qn, 2.0 * voxel)
+        refit = HingeSearch(T_refit, s, s, 0.0)
+    if refit.score_after < keep * score:
+        return found
+    refit.score_before, refit.from_refit = score, True
+    return refit

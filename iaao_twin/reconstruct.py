@@ -326,10 +326,13 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         tree_parents = kinematic_tree.build_tree(S.points, lab_s, motions, voxel)
     end_view = (data["end"].images, np.linalg.inv(G), margin)
     with timer("axis_snap"):
+        gravity_refits = {}
         if cfg.gravity and cfg.axis_snap:
-            _snap_axes(S.points, S.normals, lab_s, Q, Qn, tree_q, motions, tree_parents, voxel, notes)
+            gravity_refits = _snap_axes(S.points, S.normals, lab_s, Q, Qn, tree_q, motions, tree_parents, voxel,
+                                        notes)
     with timer("hinge_search"):
-        _search_hinges(S.points, S.normals, lab_s, Q, Qn, tree_q, motions, tree_parents, voxel, end_view, notes)
+        _search_hinges(S.points, S.normals, lab_s, Q, Qn, tree_q, motions, tree_parents, voxel, end_view, notes,
+                       gravity_refits)
     with timer("joint_fit"):
         joints, part_names, dropped, still = _fit_joints(S.points, S.normals, lab_s, Qn, tree_q, lab_e, motions,
                                                          tree_parents, voxel, end_view, cfg, notes)
@@ -832,26 +835,33 @@ def part_label(model: joint_fit.JointModel, points: np.ndarray) -> str:
     return "lid" if model.origin[2] <= zmid else "door"
 
 
-def _snap_axes(P, Pn, lab_s, Q, Qn, tree_q: cKDTree, motions, parents, voxel: float, notes: list[str]) -> None:
+def _snap_axes(P, Pn, lab_s, Q, Qn, tree_q: cKDTree, motions, parents, voxel: float,
+               notes: list[str]) -> dict[int, np.ndarray]:
     """Refit each part's motion in place with its joint axis along world z or in the horizontal plane
     where the data agree as well (axis_snap); parents before their children, whose axes are fitted
-    relative to them."""
+    relative to them. Returns the refits not kept {part: (4, 4) motion}, for the hinge search."""
     def depth(k: int) -> int:
         return 0 if parents[k] <= 0 else 1 + depth(parents[k])
 
+    cfg = axis_snap.AxisSnapConfig()
+    not_kept: dict[int, np.ndarray] = {}
     for k in sorted(range(1, len(motions)), key=depth):
         sel = lab_s == k
         if not sel.any():
             continue
-        snap = axis_snap.snap_axis(motions[k], motions[parents[k]], P[sel], Pn[sel], Q, Qn, voxel,
-                                   np.array([0.0, 0.0, 1.0]), tree=tree_q)
+        snap = axis_snap.refit_axis(motions[k], motions[parents[k]], P[sel], Pn[sel], Q, Qn, voxel,
+                                    np.array([0.0, 0.0, 1.0]), cfg, tree=tree_q)
         if snap is None:
+            continue
+        if snap.matched_snap < cfg.keep * snap.matched_free:
+            not_kept[k] = snap.T
             continue
         motions[k] = snap.T
         if snap.tilt_deg >= 1.0:
             notes.append(f"part_{k}: its axis refitted {snap.kind}, {snap.tilt_deg:.1f} deg from the free fit's "
                          f"(points on the other state's surface {snap.matched_free:.3f} -> "
                          f"{snap.matched_snap:.3f}; --no-axis-snap keeps the free fit)")
+    return not_kept
 
 
 def _seen_fit(moved: np.ndarray, tree_q: cKDTree, end_view, voxel: float) -> tuple[float, float]:
@@ -869,9 +879,10 @@ def _seen_fit(moved: np.ndarray, tree_q: cKDTree, end_view, voxel: float) -> tup
 
 
 def _search_hinges(P, Pn, lab_s, Q, Qn, tree_q: cKDTree, motions, parents, voxel: float, end_view,
-                   notes: list[str]) -> None:
+                   notes: list[str], gravity_refits: dict[int, np.ndarray]) -> None:
     """Search again, in place, the pivot and angle of each revolute part whose seen points the end
-    surface confirms least (hinge_search)."""
+    surface confirms least (hinge_search), from its gravity-aligned refit too where axis_snap did not keep
+    one (`gravity_refits`, from _snap_axes)."""
     cfg = hinge_search.HingeSearchConfig()
     for k in range(1, len(motions)):
         sel = lab_s == k
@@ -880,14 +891,21 @@ def _search_hinges(P, Pn, lab_s, Q, Qn, tree_q: cKDTree, motions, parents, voxel
         _, fraction = _seen_fit(transform_points(motions[k], P[sel]), tree_q, end_view, voxel)
         if fraction >= cfg.max_inlier_fraction:
             continue
-        found = hinge_search.search_hinge(motions[k], motions[parents[k]], P[sel], Pn[sel], Q, Qn, voxel, cfg,
-                                          tree=tree_q)
+        found = hinge_search.search_hinge_or_refit(motions[k], gravity_refits.get(k), motions[parents[k]], P[sel],
+                                                   Pn[sel], Q, Qn, voxel, cfg, tree=tree_q,
+                                                   keep=axis_snap.AxisSnapConfig().keep)
         if found is None:
             continue
         motions[k] = found.T
-        notes.append(f"part_{k}: {fraction:.2f} of its seen points confirmed its turn; a pivot "
-                     f"{found.pivot_shift:.3g} units away fits the other state's surface better (Tukey-weighted share "
-                     f"{found.score_before:.3f} -> {found.score_after:.3f}; see hinge_search)")
+        if found.from_refit:
+            notes.append(f"part_{k}: {fraction:.2f} of its seen points confirmed its turn; its axis refitted along "
+                         f"gravity and searched fits the other state's surface as well as the free axis searched "
+                         f"(Tukey-weighted share {found.score_before:.4f} -> {found.score_after:.4f}) and was kept "
+                         "(see hinge_search)")
+        else:
+            notes.append(f"part_{k}: {fraction:.2f} of its seen points confirmed its turn; a pivot "
+                         f"{found.pivot_shift:.3g} units away fits the other state's surface better (Tukey-weighted "
+                         f"share {found.score_before:.3f} -> {found.score_after:.3f}; see hinge_search)")
 
 
 def _fit_joints(P, Pn, lab_s, Qn, tree_q, lab_e, motions, parents, voxel, end_view, cfg, notes):

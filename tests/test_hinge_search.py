@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 
 from iaao_twin import joint_fit
-from iaao_twin.hinge_search import search_hinge
+from iaao_twin.hinge_search import search_hinge, search_hinge_or_refit
 from iaao_twin.part_motion import rotation_about
 from test_export_fixtures import box_between, surface_samples
 
@@ -47,3 +47,38 @@ def test_a_right_hinge_is_left_alone():
     if found is not None:  # a sample's tie broken by a hair: the turn must stay where it was
         m = joint_fit.fit_joint(found.T, P)
         assert abs(np.degrees(m.value) - 70) < 0.1 and found.pivot_shift < 0.5 * VOXEL
+
+
+def _tilted(deg: float) -> np.ndarray:
+    """AXIS tilted by deg towards world z."""
+    t = np.radians(deg)
+    return np.cos(t) * AXIS + np.sin(t) * np.array([0.0, 0.0, 1.0])
+
+
+def _axis_off_deg(T: np.ndarray, P: np.ndarray, axis: np.ndarray) -> float:
+    d = np.asarray(joint_fit.fit_joint(T, P).direction)
+    return float(np.degrees(np.arccos(min(1.0, abs(d @ axis)))))
+
+
+def test_a_tilted_fit_gives_way_to_its_gravity_refit_searched():
+    # the free fit tilted 2.5 deg off horizontal (axis_snap kept it: its ICP optimum was shallow), the
+    # horizontal refit 3 voxels below the hinge and 1.5 deg short: searched, the refit fits as well
+    P, Pn, Q, Qn = _scene(rotation_about(AXIS, HINGE, np.radians(70)))
+    free = rotation_about(_tilted(2.5), HINGE + [0.0, 0.0, -VOXEL], np.radians(69.0))
+    refit = rotation_about(AXIS, HINGE + [0.0, 0.0, -3 * VOXEL], np.radians(68.5))
+    alone = search_hinge(free, np.eye(4), P, Pn, Q, Qn, VOXEL)
+    assert alone is None or _axis_off_deg(alone.T, P, AXIS) > 2.0  # the search alone keeps the tilt
+    found = search_hinge_or_refit(free, refit, np.eye(4), P, Pn, Q, Qn, VOXEL)
+    assert found is not None and found.from_refit
+    assert _axis_off_deg(found.T, P, AXIS) < 0.1
+    assert abs(np.degrees(joint_fit.fit_joint(found.T, P).value) - 70) < 0.3
+
+
+def test_a_hinge_that_really_is_tilted_keeps_its_axis():
+    axis = _tilted(6.0)
+    P, Pn, Q, Qn = _scene(rotation_about(axis, HINGE, np.radians(70)))
+    free = rotation_about(axis, HINGE + [0.0, 0.0, -2 * VOXEL], np.radians(69.0))
+    refit = rotation_about(AXIS, HINGE + [0.0, 0.0, -2 * VOXEL], np.radians(69.0))
+    found = search_hinge_or_refit(free, refit, np.eye(4), P, Pn, Q, Qn, VOXEL)
+    assert found is not None and not found.from_refit
+    assert _axis_off_deg(found.T, P, axis) < 0.01
