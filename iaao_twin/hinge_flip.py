@@ -73,19 +73,29 @@ def hinge_flip(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
     d = axis_rest_distance(model, P, tree)
     if d <= cfg.far * size:
         return None
-    half = part_motion.rotation_about(model.direction, P.mean(0), np.pi)
-    T2 = part_motion.refine_motion(P, Pn, Q, Qn, T @ half, voxel)
-    twin = joint_fit.fit_joint(T2, P)
-    if twin is None or twin.type != "revolute":
-        return None
-    d2 = axis_rest_distance(twin, P, tree)
-    if d2 > cfg.near * size:
-        return None
-    margin = cfg.margin_voxels * voxel
-    for pts, M, obs in ((P, T_end_from_start @ T2, images_end), (Q_part, np.linalg.inv(T2), images_start)):
+    half = T @ part_motion.rotation_about(model.direction, P.mean(0), np.pi)
+    # refined, and as it is: ICP of a door whose two states share little surface can drift (the misaligned
+    # oven at 64 x 512 px: from 70.1 deg about its hinge to 56.7 deg, the axis 0.21 units from the rest)
+    for T2 in (part_motion.refine_motion(P, Pn, Q, Qn, half, voxel), half):
+        twin = joint_fit.fit_joint(T2, P)
+        if twin is None or twin.type != "revolute":
+            continue
+        d2 = axis_rest_distance(twin, P, tree)
+        if d2 <= cfg.near * size and _uncontradicted(T2, P, Q_part, images_start, images_end, T_end_from_start,
+                                                     cfg.margin_voxels * voxel, cfg.max_contradicted):
+            return Flip(T2, d, d2)
+    return None
+
+
+def _uncontradicted(T: np.ndarray, P: np.ndarray, Q_part: np.ndarray, images_start: StateImages,
+                    images_end: StateImages, T_end_from_start: np.ndarray, margin: float, max_share: float) -> bool:
+    """Whether the motion T (4, 4) lands at most max_share of the part's start points P (n, 3) where the end
+    cameras saw free space, and of its end points Q_part (k, 3, start world) moved back where the start
+    cameras did."""
+    for pts, M, obs in ((P, T_end_from_start @ T, images_end), (Q_part, np.linalg.inv(T), images_start)):
         if len(pts) == 0:
             continue
         free, occ = visibility_votes(transform_points(M, pts), obs, margin)
-        if np.mean((free >= 2) & (free > occ)) > cfg.max_contradicted:
-            return None
-    return Flip(T2, d, d2)
+        if np.mean((free >= 2) & (free > occ)) > max_share:
+            return False
+    return True

@@ -314,9 +314,10 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         for k in range(1, len(motions)):
             sel = lab_s == k
             sel[found[k - 1].idx_start] = True
-            flip = hinge_flip.hinge_flip(motions[k], S.points[sel], S.normals[sel], Q, Qn, Q[lab_e == k],
-                                         S.points[~sel], data["start"].images, data["end"].images,
-                                         np.linalg.inv(G), voxel)
+            # the rest of the object as both states saw it: a closed door hides the body's edge at its hinge
+            rest = np.concatenate([S.points[~sel], Q[lab_e == 0]])
+            flip = hinge_flip.hinge_flip(motions[k], S.points[sel], S.normals[sel], Q, Qn, Q[lab_e == k], rest,
+                                         data["start"].images, data["end"].images, np.linalg.inv(G), voxel)
             if flip is not None:
                 motions[k] = flip.T
                 notes.append(f"part_{k}: its turn's axis ran {flip.axis_rest:.3g} units from the rest of the "

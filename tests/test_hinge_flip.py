@@ -51,3 +51,26 @@ def test_a_doors_twin_motion_gives_way_to_its_hinge():
     assert flip.axis_rest > 0.1 and flip.twin_axis_rest < 0.02
     # the hinge's own turn is left as it is
     assert hinge_flip(OPEN, P, Pn, Q, Qn, Q_door, B, start, end, np.eye(4), VOXEL) is None
+
+
+def test_a_twin_that_icp_would_drift_is_taken_as_it_is():
+    # the cameras see the closed door's front and the opened door's inside only (an oven's door seen from
+    # above): ICP of the twin has little to hold on to and drifts (to about 87 degrees here), the twin as it
+    # is turns the plate about its hinge
+    body = [box_between((-0.2, -0.2, 0), (0.2, 0.2, 0.4))]
+    door = box_between((0.2, -0.18, 0.02), (0.22, 0.18, 0.38))
+    opened = door.copy().apply_transform(OPEN)
+    rng = np.random.default_rng(0)
+    P, Pn = surface_samples([door], 6000, rng)
+    P, Pn = P[Pn[:, 0] > 0.9], Pn[Pn[:, 0] > 0.9]
+    Q_door, Qn_door = surface_samples([opened], 6000, rng)
+    Q_door, Qn_door = Q_door[Qn_door[:, 2] > 0.5], Qn_door[Qn_door[:, 2] > 0.5]
+    B, Bn = surface_samples(body, 12000, rng)
+    Q, Qn = np.concatenate([B, Q_door]), np.concatenate([Bn, Qn_door])
+    start, end = _images(body + [door]), _images(body + [opened])
+    twin = OPEN @ rotation_about(np.array([0.0, 1.0, 0.0]), door.bounds.mean(0), np.pi)
+    flip = hinge_flip(twin, P, Pn, Q, Qn, Q_door, B, start, end, np.eye(4), VOXEL)
+    assert flip is not None
+    m = joint_fit.fit_joint(flip.T, P)
+    assert abs(abs(np.degrees(m.value)) - 70) < 0.5
+    assert np.linalg.norm(np.cross(HINGE - m.origin, m.direction)) < 3 * VOXEL
