@@ -311,6 +311,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                              f"{sp.share:.2f} of its neighbourhood on the other state's surface, staying put "
                              f"{sp.share_still:.2f} (see small_parts)")
     with timer("hinge_flip"):
+        flipped = False
         for k in range(1, len(motions)):
             sel = lab_s == k
             sel[found[k - 1].idx_start] = True
@@ -320,9 +321,12 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
                                          data["start"].images, data["end"].images, np.linalg.inv(G), voxel)
             if flip is not None:
                 motions[k] = flip.T
+                flipped = True
                 notes.append(f"part_{k}: its turn's axis ran {flip.axis_rest:.3g} units from the rest of the "
                              f"object; the same plate turned the other way about an axis {flip.twin_axis_rest:.2g} "
                              "units from it explains the data too and was kept (see hinge_flip)")
+        if flipped:  # a door found in two pieces, one of them as its twin (the oven at 64 x 512 px), is one again
+            _join_turned_alike(found, motions, [], S, tree_q, Qn, voxel, notes, labels=(lab_s, lab_e))
     with timer("kinematic_tree"):
         tree_parents = kinematic_tree.build_tree(S.points, lab_s, motions, voxel)
     end_view = (data["end"].images, np.linalg.inv(G), margin)
@@ -703,13 +707,14 @@ def _turned_alike_pairs(parts: list[moving_parts.MovingPart], P: np.ndarray, vox
 
 
 def _join_turned_alike(found: list[moving_parts.MovingPart], motions: list[np.ndarray], rescanned: list[int], S,
-                       tree_q: cKDTree, Qn, voxel: float, notes: list[str]) -> None:
+                       tree_q: cKDTree, Qn, voxel: float, notes: list[str],
+                       labels: tuple[np.ndarray, ...] = ()) -> None:
     """In place: two found parts that are one rigid body cut in pieces (_turned_alike_pairs, on their refined
     motions) become one part, with the motion of the two that lands more of their joined start points on the
     other state's surface (tree_q: the end surface's KD-tree, start world, normals Qn); `rescanned` (indices
-    into motions) is renumbered. 103100 at capture seed 1: its stapler body, turned 107.6 deg, came out as
-    three parts, one of them with its pivot 0.36 units off (Axis Pos 0.361 on the body, Part Motion 41 deg,
-    two extra joints)."""
+    into motions) and the per-point `labels` arrays (after the labels stage) are renumbered. 103100 at capture
+    seed 1: its stapler body, turned 107.6 deg, came out as three parts, one of them with its pivot 0.36 units
+    off (Axis Pos 0.361 on the body, Part Motion 41 deg, two extra joints)."""
     while True:
         now = [moving_parts.MovingPart(motions[k], p.idx_start, p.idx_end, p.score)
                for k, p in enumerate(found, start=1)]
@@ -729,6 +734,9 @@ def _join_turned_alike(found: list[moving_parts.MovingPart], motions: list[np.nd
         found[keep].idx_end = np.union1d(found[i].idx_end, found[j].idx_end)
         del found[gone], motions[gone + 1]
         rescanned[:] = [k - (k > gone + 1) for k in rescanned if k != gone + 1]
+        for lab in labels:
+            lab[lab == gone + 1] = keep + 1
+            lab[lab > gone + 1] -= 1
 
 
 def simplest(explanations: list[Explanation], tie: float = 0.01, points: np.ndarray | None = None,

@@ -599,12 +599,16 @@ def test_pieces_of_one_body_turned_alike_join_under_the_motion_that_lands_them()
              moving_parts.MovingPart(T_door, door_idx, door_idx, 80)]
     motions = [np.eye(4), T_slid, T_true, T_door]
     rescanned, notes = [2, 3], []
-    _join_turned_alike(found, motions, rescanned, SimpleNamespace(points=P, normals=N), cKDTree(Q), Qn, voxel, notes)
+    labels = np.zeros(len(P) + 5, dtype=int)  # after the labels stage (five more points: the base's)
+    labels[far_end], labels[near_end], labels[door_idx] = 1, 2, 3
+    _join_turned_alike(found, motions, rescanned, SimpleNamespace(points=P, normals=N), cKDTree(Q), Qn, voxel, notes,
+                       labels=(labels,))
     assert len(found) == 2 and len(motions) == 3 and len(notes) == 1
     assert np.allclose(motions[1], T_true) and np.allclose(motions[2], T_door)
     assert np.array_equal(found[0].idx_start, np.arange(nb))
     assert np.array_equal(found[1].idx_start, door_idx)
     assert rescanned == [1, 2]
+    assert (labels[:nb] == 1).all() and (labels[door_idx] == 2).all() and (labels[len(P):] == 0).all()
 
 
 def test_a_piece_split_off_a_rescanned_lid_joins_it_and_a_door_stays():
