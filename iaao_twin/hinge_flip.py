@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from . import joint_fit, part_motion
 from .gaussians import StateImages
+from .hinge_search import search_hinge
 from .joints import transform_points
 from .moving_parts import visibility_votes
 
@@ -74,9 +75,14 @@ def hinge_flip(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
     if d <= cfg.far * size:
         return None
     half = T @ part_motion.rotation_about(model.direction, P.mean(0), np.pi)
-    # refined, and as it is: ICP of a door whose two states share little surface can drift (the misaligned
-    # oven at 64 x 512 px: from 70.1 deg about its hinge to 56.7 deg, the axis 0.21 units from the rest)
-    for T2 in (part_motion.refine_motion(P, Pn, Q, Qn, half, voxel), half):
+    # refined by ICP, or else by the hinge search's grid, or else as it is: ICP of a door whose two states
+    # share little surface can drift (the misaligned oven at 64 x 512 px: from 70.1 deg about its hinge to
+    # 56.7 deg, the axis 0.21 units from the rest), and the half turn about the seen points' middle leaves the
+    # pivot off by about half the plate's thickness (that oven: 2.7 cm)
+    refits = (lambda: part_motion.refine_motion(P, Pn, Q, Qn, half, voxel),
+              lambda: _searched(half, P, Pn, Q, Qn, voxel), lambda: half)
+    for refit in refits:
+        T2 = refit()
         twin = joint_fit.fit_joint(T2, P)
         if twin is None or twin.type != "revolute":
             continue
@@ -85,6 +91,13 @@ def hinge_flip(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
                                                      cfg.margin_voxels * voxel, cfg.max_contradicted):
             return Flip(T2, d, d2)
     return None
+
+
+def _searched(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: np.ndarray, voxel: float) -> np.ndarray:
+    """The turn T (4, 4) with its pivot and angle searched on hinge_search's grid (T itself when no turn
+    there scores higher)."""
+    found = search_hinge(T, np.eye(4), P, Pn, Q, Qn, voxel)
+    return T if found is None else found.T
 
 
 def _uncontradicted(T: np.ndarray, P: np.ndarray, Q_part: np.ndarray, images_start: StateImages,
