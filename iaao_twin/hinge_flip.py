@@ -15,7 +15,8 @@ So when a revolute part's axis lies farther than `far` of the part's size from e
 object, its twin (the motion composed with a half turn about the part's centre line along the axis,
 refined with ICP) replaces it if that axis lies within `near` of the part's size from the rest and its
 moved points do not land where the other state saw free space (at most `max_contradicted` of them, in
-either direction: the oven's true turn lands 0.045 / 0.017 there).
+either direction: the oven's true turn lands 0.045 / 0.017 there). When the refined twin fails those
+tests, the twin with its pivot and angle searched on hinge_search's grid is tried, then the twin as it is.
 """
 
 from __future__ import annotations
