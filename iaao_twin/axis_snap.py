@@ -36,13 +36,15 @@ class AxisSnapConfig:
 class Snap:
     """T (4, 4) the part's refitted start -> end motion (start world); kind "vertical"|"horizontal";
     tilt_deg how far the free axis was from that; matched_free / matched_snap the fractions of the part's
-    points on the other state's surface under each."""
+    points on the other state's surface under each; kept whether the refit replaces the free motion (it
+    matches at least AxisSnapConfig.keep of the free motion's share)."""
 
     T: np.ndarray
     kind: str
     tilt_deg: float
     matched_free: float
     matched_snap: float
+    kept: bool
 
 
 def _families(model: joint_fit.JointModel, rel: np.ndarray, centre: np.ndarray, up: np.ndarray,
@@ -100,7 +102,7 @@ def snap_axis(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndarray
     """The part's motion refitted with its joint axis along gravity, or None when the free motion stays
     (refit_axis's refit, kept when it matches at least `cfg.keep` of the free motion's share)."""
     snap = refit_axis(T, T_parent, P, Pn, Q, Qn, voxel, up, cfg, tree)
-    return snap if snap is not None and snap.matched_snap >= cfg.keep * snap.matched_free else None
+    return snap if snap is not None and snap.kept else None
 
 
 def refit_axis(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray,
@@ -139,5 +141,5 @@ def refit_axis(T: np.ndarray, T_parent: np.ndarray, P: np.ndarray, Pn: np.ndarra
         M = T_parent @ motion(x)
         f = matched(M)
         if best is None or f > best.matched_snap:
-            best = Snap(M, kind, tilt, f_free, f)
+            best = Snap(M, kind, tilt, f_free, f, kept=f >= cfg.keep * f_free)
     return best

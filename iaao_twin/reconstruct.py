@@ -852,17 +852,16 @@ def _snap_axes(P, Pn, lab_s, Q, Qn, tree_q: cKDTree, motions, parents, voxel: fl
     def depth(k: int) -> int:
         return 0 if parents[k] <= 0 else 1 + depth(parents[k])
 
-    cfg = axis_snap.AxisSnapConfig()
     not_kept: dict[int, np.ndarray] = {}
     for k in sorted(range(1, len(motions)), key=depth):
         sel = lab_s == k
         if not sel.any():
             continue
         snap = axis_snap.refit_axis(motions[k], motions[parents[k]], P[sel], Pn[sel], Q, Qn, voxel,
-                                    np.array([0.0, 0.0, 1.0]), cfg, tree=tree_q)
+                                    np.array([0.0, 0.0, 1.0]), tree=tree_q)
         if snap is None:
             continue
-        if snap.matched_snap < cfg.keep * snap.matched_free:
+        if not snap.kept:
             not_kept[k] = snap.T
             continue
         motions[k] = snap.T
