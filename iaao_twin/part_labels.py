@@ -11,6 +11,12 @@ explained point along the observed surface, among the labels still allowed for t
 - only the core of each explained region spreads: explained points at the rim of a region are often
   coincidences (a drawer's side wall near the cabinet's frame fits the base's motion), so the sources are
   eroded a few rings, and explained points cut off from their label's main region are dropped;
+- the points the graph does not reach take the vote of their nearest sources and of the points those
+  reached, not of the explained points that the erosion or pruning dropped: those keep their own label
+  but do not lend it. At 512 px with depth noise most Gaussians have no graph edge, and a fridge's floor,
+  seen only past its open doors, took its doors' labels from the scattered coincidences on it (a turn
+  about a vertical axis maps a floor onto itself): 10,263 of its points in the upper door's mesh, CD-m
+  152.7; 2,827 and 0.09 with these voters;
 - two points that several motions explain are not joined across a colour edge (`delta_e` CIELAB units
   apart): their motions cannot tell them apart, their colours can (41083's door CD-m 2.26 -> 0.16 without
   those edges; a blade sliding along itself in a handle of another colour); a point one motion explains
@@ -96,7 +102,8 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
     ps, ns : (n, 3) start points and normals; qe, ne : (m, 3) end points and normals in the start world.
     motions : list of (4, 4) start -> end motions in the start world, index 0 = the base (identity).
     graphs : (start, end) surface graphs (surface_graph); without them the unexplained take the vote of
-    their k nearest explained points, which is also the fallback for points the graph does not reach.
+    their k nearest explained points; with them, points the graph does not reach take the vote of their k
+    nearest sources and points the sources reached.
     visibility : (start images, end images, T_end_from_start (4, 4) world to world, margin).
     colors : (start (n, 3), end (m, 3)) the points' colours in [0, 1], for the graphs' colour edges.
     Returns (labels_start (n,), labels_end (m,)), -1 = no label allowed.
@@ -121,9 +128,12 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
             # own): its components prune the sources, its paths carry them
             within = [_restrict(g, allowed[:, label]) for label in range(allowed.shape[1])]
             sources = _prune(within, _erode(g, lab))
-            lab = np.where(lab >= 0, lab, _propagate(within, sources, allowed))
-            lab = _patch_vote(g, N, lab, ~fits.any(1), allowed)
-        out.append(_vote(P, lab, allowed, k, fill_base=possible is None))
+            reached = _patch_vote(g, N, np.where(lab >= 0, sources, _propagate(within, sources, allowed)),
+                                  ~fits.any(1), allowed)
+            lab = np.where(lab >= 0, lab, _vote(P, reached, allowed, k, fill_base=possible is None))
+        else:
+            lab = _vote(P, lab, allowed, k, fill_base=possible is None)
+        out.append(lab)
     return out[0], out[1]
 
 

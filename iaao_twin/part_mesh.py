@@ -81,6 +81,7 @@ class PartMeshConfig:
     own_fraction: float = 0.5  # with state_images: a moving part's smaller piece is kept when this fraction of
     # its vertices were seen as the part's own in both states (see _seen_own)
     max_faces: int | None = 50000  # quadric-simplify larger meshes to this many faces (CoACD runs on them)
+    max_off_voxels: float = 3.0  # ... gently where the default left surface this far off (see simplify)
 
 
 def fuse_part_meshes(capture: Capture, pixel_labels: dict[str, list[np.ndarray]],
@@ -280,7 +281,7 @@ def _clean(mesh, cfg: PartMeshConfig, voxel_size: float, keep_fraction: float, v
     V, F = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     colors = (np.clip(np.asarray(mesh.vertex_colors), 0, 1) * 255).round().astype(np.uint8)
     if cfg.max_faces is not None and len(F) > cfg.max_faces:
-        V, F, colors = simplify(V, F, colors, cfg.max_faces)
+        V, F, colors = simplify(V, F, colors, cfg.max_faces, cfg.max_off_voxels * voxel_size)
     tm = trimesh.Trimesh(V, F, vertex_colors=colors if len(colors) else None, process=True)
     tm.update_faces(tm.nondegenerate_faces())
     tm.remove_unreferenced_vertices()
@@ -399,8 +400,8 @@ def connected_pieces(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return piece, np.bincount(piece)
 
 
-def simplify(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, max_faces: int
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def simplify(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, max_faces: int,
+             max_off: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Quadric edge-collapse decimation to about max_faces triangles (fast-simplification).
 
     vertices (n, 3), triangles (m, 3), colors (n, 3) uint8 (or (0, 3)) -> the same for the simplified mesh;
@@ -408,14 +409,34 @@ def simplify(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, ma
     slide walls continue a drawer from its border (12085's CD-m 9.7 without, 8.6 with; README, Stage 9).
     open3d's simplify_quadric_decimation took 5.3 s on a cabinet's three parts (after vertex clustering the
     330,000-triangle base), this 1.0 s, as close to the unsimplified meshes or closer.
+
+    max_off (metres): the library's default aggressiveness (7) is tried first, then 5 and 3, until at most
+    1 % of the result's area (by triangle centroids) lies farther than max_off from every old vertex. On
+    the noisy oven's base at 512 px (393,053 triangles, full of holes) 7 bridged its cavity with triangles
+    0.33 units long: 25 % of the area 3 voxels off, its Chamfer distance to the true surface 2.27
+    unsimplified and 4.51 simplified; at 5, 0 % off and 2.27. The built-in cabinet's meshes have none off
+    at 7.
     """
     import fast_simplification
     from scipy.spatial import cKDTree
 
-    V, F = fast_simplification.simplify(np.asarray(vertices, np.float64), np.asarray(triangles, np.int64),
-                                        target_count=int(max_faces), preserve_border=True)
-    if len(F) > max_faces:  # mostly border (thin strips): the border must give way too
-        V, F = fast_simplification.simplify(V, F, target_count=int(max_faces))
+    V0, F0 = np.asarray(vertices, np.float64), np.asarray(triangles, np.int64)
+    tree = None if max_off is None else cKDTree(V0)
+    for agg in (7, 5, 3):
+        V, F = fast_simplification.simplify(V0, F0, target_count=int(max_faces), preserve_border=True, agg=agg)
+        if len(F) > max_faces:  # mostly border (thin strips): the border must give way too
+            V, F = fast_simplification.simplify(V, F, target_count=int(max_faces), agg=agg)
+        if tree is None or _off_area(V, F, tree, max_off) <= 0.01:
+            break
     if len(colors):
-        colors = colors[cKDTree(vertices).query(V)[1]]
+        colors = colors[(cKDTree(V0) if tree is None else tree).query(V)[1]]
     return V, F.astype(np.int64), colors
+
+
+def _off_area(V: np.ndarray, F: np.ndarray, tree, max_off: float) -> float:
+    """Share of the area of the mesh V (n, 3), F (m, 3) whose triangles' centroids lie farther than
+    max_off from every point of the cKDTree `tree`."""
+    T = V[F]
+    area = np.linalg.norm(np.cross(T[:, 1] - T[:, 0], T[:, 2] - T[:, 0]), axis=1)
+    off = tree.query(T.mean(1), distance_upper_bound=max_off)[0] > max_off
+    return float(area[off].sum() / max(area.sum(), 1e-30))

@@ -161,3 +161,47 @@ def test_a_part_sliding_along_itself_stops_at_its_colour_edge():
     assert (plain[col < 25] == 1).all() and (plain[col > 35] == 0).all()
     cut, _ = part_labels.assign_labels(*args, graphs=graphs, colors=(colors, colors[kept]))
     assert (cut[col < 15] == 1).all() and (cut[col >= 15] == 0).all()
+
+
+def _near_pairs_graph(points: np.ndarray, joined: np.ndarray, radius: float):
+    """(n, n) graph joining the points (n, 3) flagged in `joined` (n,) that lie within radius of each other;
+    the others have no edge (as most Gaussians have at 512 px with depth noise)."""
+    from scipy.sparse import coo_matrix
+
+    idx = np.flatnonzero(joined)
+    pairs = cKDTree(points[idx]).query_pairs(radius, output_type="ndarray")
+    a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
+    w = np.linalg.norm(points[a] - points[b], axis=1)
+    n = len(points)
+    return coo_matrix((np.r_[w, w], (np.r_[a, b], np.r_[b, a])), shape=(n, n)).tocsr()
+
+
+def test_points_the_graph_does_not_reach_do_not_take_the_label_of_scattered_coincidences():
+    # a floor at z=0 seen by both states (the base, x < 0) continues into a floor seen only at the end (an
+    # appliance's inside past its open door, x >= 0) that no motion explains, except one point in 20 that
+    # part 1's motion (a lift by 0.5) happens to carry onto a start point. The unseen floor has no graph
+    # edge. Its points must take the base's label from the base floor beside it, not the coincidences'
+    # label from among them; the coincidences keep their own
+    step = 0.01
+    xs, ys = np.arange(-30, 100) * step, np.arange(30) * step
+    floor = np.stack(np.meshgrid(xs, ys, indexing="ij"), -1).reshape(-1, 2)
+    floor = np.c_[floor, np.zeros(len(floor))]
+    seen = floor[:, 0] < 0
+    i, j = np.round(floor[:, 0] / step).astype(int), np.round(floor[:, 1] / step).astype(int)
+    lucky = ~seen & (i % 4 == 0) & (j % 5 == 0)
+    plate = np.c_[np.stack(np.meshgrid(np.arange(30) * step - 2.0, ys, indexing="ij"), -1).reshape(-1, 2),
+                  np.full(900, 1.5)]  # part 1 at the start, lifted to z=2 at the end
+    lift = np.eye(4)
+    lift[2, 3] = 0.5
+    ps = np.vstack([floor[seen], floor[lucky] - lift[:3, 3], plate])
+    qe = np.vstack([floor, plate + lift[:3, 3]])
+    up_s, up_e = np.tile([0.0, 0.0, 1.0], (len(ps), 1)), np.tile([0.0, 0.0, 1.0], (len(qe), 1))
+    n_floor = len(floor)
+    joined_e = np.r_[seen, np.ones(len(plate), bool)]
+    graphs = (_near_pairs_graph(ps, np.ones(len(ps), bool), 1.5 * step),
+              _near_pairs_graph(qe, joined_e, 1.5 * step))
+    _, lab_e = part_labels.assign_labels(ps, up_s, qe, up_e, [np.eye(4), lift], 0.5 * step, graphs=graphs)
+    unseen = np.r_[~seen & ~lucky, np.zeros(len(plate), bool)]
+    assert (lab_e[unseen] == 0).mean() > 0.95
+    assert (lab_e[:n_floor][lucky] == 1).all() and (lab_e[:n_floor][seen] == 0).all()
+    assert (lab_e[n_floor:] == 1).all()

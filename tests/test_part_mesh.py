@@ -387,3 +387,24 @@ def test_the_depth_as_smoothed_fuses_closer_to_the_surface_than_the_raw_noisy_de
     d_raw, d = _dist_to(box, raw.vertices), _dist_to(box, fused.vertices)
     assert np.mean(d) < 0.7 * np.mean(d_raw) and np.mean(d) < VOXEL / 2
     assert _covered(fused, _face_samples(box, (0, -1, 0)), 1.5 * VOXEL) > 0.9
+
+
+def test_simplify_off_the_surface_tries_gentler_collapses():
+    import fast_simplification
+    from scipy.spatial import cKDTree
+
+    from iaao_twin.part_mesh import _off_area, simplify
+
+    sphere = trimesh.creation.icosphere(5)
+    V, F = np.asarray(sphere.vertices), np.asarray(sphere.faces)
+    above = np.array([[0, 0, 5], [1, 0, 5], [0, 1, 5.0]])  # a triangle 4 units above the unit sphere
+    assert _off_area(above, np.array([[0, 1, 2]]), cKDTree(V), 0.5) == 1.0
+    assert _off_area(V, F, cKDTree(V), 0.05) == 0.0
+    # the default collapses (7) stay on the sphere and are kept; a tolerance that nothing meets ends at
+    # the gentlest (3), whose triangles differ
+    by_agg = {agg: fast_simplification.simplify(V, F, target_count=2000, preserve_border=True, agg=agg)[1]
+              for agg in (7, 3)}
+    assert not np.array_equal(by_agg[7], by_agg[3])
+    none = np.zeros((0, 3), np.uint8)
+    assert np.array_equal(simplify(V, F, none, 2000, max_off=0.05)[1], by_agg[7])
+    assert np.array_equal(simplify(V, F, none, 2000, max_off=1e-12)[1], by_agg[3])
