@@ -63,8 +63,9 @@ def hinge_flip(T: np.ndarray, P: np.ndarray, Pn: np.ndarray, Q: np.ndarray, Qn: 
 
     T : (4, 4) the part's motion, start -> end in the start world. P, Pn : (n, 3) its start points and
     normals. Q, Qn : (m, 3) every end point and normal in the start world; Q_part (k, 3) the part's.
-    rest : (r, 3) the start points of everything else. T_end_from_start : (4, 4) the start world into the
-    end state's world (for its cameras).
+    rest : (r, 3) the points of everything else, start world (reconstruct passes the other start points
+    and the end state's base points: a closed door hides the body's edge at its hinge).
+    T_end_from_start : (4, 4) the start world into the end state's world (for its cameras).
     """
     cfg = config or HingeFlipConfig()
     model = joint_fit.fit_joint(T, P)

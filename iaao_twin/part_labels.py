@@ -130,7 +130,7 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
             sources = _prune(within, _erode(g, lab))
             reached = _patch_vote(g, N, np.where(lab >= 0, sources, _propagate(within, sources, allowed)),
                                   ~fits.any(1), allowed)
-            lab = np.where(lab >= 0, lab, _vote(P, reached, allowed, k, fill_base=possible is None))
+            lab = np.where(lab >= 0, lab, _vote(P, reached, allowed, k, fill_base=possible is None, fill=lab < 0))
         else:
             lab = _vote(P, lab, allowed, k, fill_base=possible is None)
         out.append(lab)
@@ -254,11 +254,14 @@ def _patch_vote(graph: csr_matrix, normals: np.ndarray, lab: np.ndarray, free: n
     return out
 
 
-def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill_base: bool) -> np.ndarray:
+def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill_base: bool,
+          fill: np.ndarray | None = None) -> np.ndarray:
     """Labels (n,) with the undecided (-1) filled by the vote of their k nearest decided points among
-    their allowed labels (n, L); -1 when none is allowed, or 0 (the base) when fill_base."""
+    their allowed labels (n, L); -1 when none is allowed, or 0 (the base) when fill_base. fill : (n,) bool,
+    the undecided to fill (default all); the others stay -1."""
     lab = lab.copy()
-    decided, und = np.flatnonzero(lab >= 0), np.flatnonzero(lab < 0)
+    todo = lab < 0 if fill is None else fill & (lab < 0)
+    decided, und = np.flatnonzero(lab >= 0), np.flatnonzero(todo)
     if len(und) and len(decided):
         _, nb = neighbours.query(cKDTree(points[decided]), points[und], k=min(k, len(decided)))
         nb = nb.reshape(len(und), -1)
@@ -269,5 +272,5 @@ def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill
         votes = np.where(ok, votes + 1e-3, -1)  # ties and no votes: the allowed label first
         lab[und] = np.where(ok.any(1), np.argmax(votes, 1), -1)
     if fill_base:
-        lab[lab < 0] = 0
+        lab[todo & (lab < 0)] = 0
     return lab
