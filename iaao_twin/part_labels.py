@@ -16,11 +16,7 @@ explained point along the observed surface, among the labels still allowed for t
   but do not lend it. At 512 px with depth noise most Gaussians have no graph edge, and a fridge's floor,
   seen only past its open doors, took its doors' labels from the scattered coincidences on it (a turn
   about a vertical axis maps a floor onto itself): 10,263 of its points in the upper door's mesh, CD-m
-  152.7; 2,827 and 0.09 with these voters. The dropped points still count among a point's k nearest,
-  casting no vote, and a point no voter among them reaches goes to the base (where it is allowed): a
-  moving label needs a voter near. Without that, the 32 x 256 cabinet's shelf edge between its door and
-  drawer, its door's rim dropped, took the drawer's label from past the rim (22 points; the shelf went
-  unlined, CD-s 0.46 -> 4.39);
+  152.7; 2,827 and 0.09 with these voters;
 - two points that several motions explain are not joined across a colour edge (`delta_e` CIELAB units
   apart): their motions cannot tell them apart, their colours can (41083's door CD-m 2.26 -> 0.16 without
   those edges; a blade sliding along itself in a handle of another colour); a point one motion explains
@@ -134,8 +130,7 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
             sources = _prune(within, _erode(g, lab))
             reached = _patch_vote(g, N, np.where(lab >= 0, sources, _propagate(within, sources, allowed)),
                                   ~fits.any(1), allowed)
-            lab = np.where(lab >= 0, lab, _vote(P, reached, allowed, k, fill_base=possible is None, fill=lab < 0,
-                                                silent=(lab >= 0) & (reached < 0)))
+            lab = np.where(lab >= 0, lab, _vote(P, reached, allowed, k, fill_base=possible is None, fill=lab < 0))
         else:
             lab = _vote(P, lab, allowed, k, fill_base=possible is None)
         out.append(lab)
@@ -260,22 +255,19 @@ def _patch_vote(graph: csr_matrix, normals: np.ndarray, lab: np.ndarray, free: n
 
 
 def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill_base: bool,
-          fill: np.ndarray | None = None, silent: np.ndarray | None = None) -> np.ndarray:
+          fill: np.ndarray | None = None) -> np.ndarray:
     """Labels (n,) with the undecided (-1) filled by the vote of their k nearest decided points among
     their allowed labels (n, L); -1 when none is allowed, or 0 (the base) when fill_base. fill : (n,) bool,
-    the undecided to fill (default all); the others stay -1. silent : (n,) bool, undecided points that
-    count among the k nearest but cast no vote (with no vote, the first allowed label wins)."""
+    the undecided to fill (default all); the others stay -1."""
     lab = lab.copy()
     todo = lab < 0 if fill is None else fill & (lab < 0)
-    near = lab >= 0 if silent is None else (lab >= 0) | silent
-    decided, und = np.flatnonzero(near), np.flatnonzero(todo)
+    decided, und = np.flatnonzero(lab >= 0), np.flatnonzero(todo)
     if len(und) and len(decided):
         _, nb = neighbours.query(cKDTree(points[decided]), points[und], k=min(k, len(decided)))
         nb = nb.reshape(len(und), -1)
         votes = np.zeros((len(und), allowed.shape[1]))
         for j in range(nb.shape[1]):
-            v = lab[decided[nb[:, j]]]
-            np.add.at(votes, (np.flatnonzero(v >= 0), v[v >= 0]), 1.0)
+            np.add.at(votes, (np.arange(len(und)), lab[decided[nb[:, j]]]), 1.0)
         ok = allowed[und]
         votes = np.where(ok, votes + 1e-3, -1)  # ties and no votes: the allowed label first
         lab[und] = np.where(ok.any(1), np.argmax(votes, 1), -1)

@@ -205,28 +205,3 @@ def test_points_the_graph_does_not_reach_do_not_take_the_label_of_scattered_coin
     assert (lab_e[unseen] == 0).mean() > 0.95
     assert (lab_e[:n_floor][lucky] == 1).all() and (lab_e[:n_floor][seen] == 0).all()
     assert (lab_e[n_floor:] == 1).all()
-
-
-def test_a_moving_label_needs_a_voter_among_the_nearest_points():
-    # a front at x=0 seen at the start: a door (part 1, lifted by 0.5 at the end) below, a drawer (part 2,
-    # pulled out by 0.3) above, and between them a shelf edge of two rows that the end state does not see
-    # (no motion explains it). The rims of both parts next to the edge have no graph edge (as at 512 px
-    # with depth noise), so erosion drops them. The edge must stay with the base: the drawer's label is
-    # only found past the rims, and the door's dropped rim must not lend it its own
-    step = 0.01
-    ys, zs = np.arange(30) * step, np.arange(-30, 31) * step
-    front = np.stack(np.meshgrid(ys, zs, indexing="ij"), -1).reshape(-1, 2)
-    front = np.c_[np.zeros(len(front)), front]
-    z = front[:, 2]
-    door, edge, drawer = z < -0.005, (z > -0.005) & (z < 0.015), z > 0.015
-    rims = (door & (z > -0.065)) | (drawer & (z < 0.035))
-    lift, pull = np.eye(4), np.eye(4)
-    lift[2, 3], pull[0, 3] = 0.5, -0.3
-    ps = front
-    qe = np.vstack([front[door] + lift[:3, 3], front[drawer] + pull[:3, 3]])
-    n_s, n_e = np.tile([-1.0, 0.0, 0.0], (len(ps), 1)), np.tile([-1.0, 0.0, 0.0], (len(qe), 1))
-    graphs = (_near_pairs_graph(ps, ~edge & ~rims, 1.5 * step),
-              _near_pairs_graph(qe, np.ones(len(qe), bool), 1.5 * step))
-    lab_s, _ = part_labels.assign_labels(ps, n_s, qe, n_e, [np.eye(4), lift, pull], 0.5 * step, graphs=graphs)
-    assert (lab_s[edge] == 0).all()
-    assert (lab_s[door] == 1).all() and (lab_s[drawer] == 2).all()
