@@ -16,7 +16,10 @@ explained point along the observed surface, among the labels still allowed for t
   but do not lend it. At 512 px with depth noise most Gaussians have no graph edge, and a fridge's floor,
   seen only past its open doors, took its doors' labels from the scattered coincidences on it (a turn
   about a vertical axis maps a floor onto itself): 10,263 of its points in the upper door's mesh, CD-m
-  152.7; 2,827 and 0.09 with these voters;
+  152.7; 2,827 and 0.09 with these voters. A point none of whose k nearest votes for a label it may take
+  stays with the base where it may, else takes the allowed label of the nearest voter (along the graph
+  where it joins them): the storage's lower drawer's side wall, seen only open (the base ruled out), and
+  the body's points beside it voting the base, took the lowest allowed label, its top drawer's;
 - two points that several motions explain are not joined across a colour edge (`delta_e` CIELAB units
   apart): their motions cannot tell them apart, their colours can (41083's door CD-m 2.26 -> 0.16 without
   those edges; a blade sliding along itself in a handle of another colour); a point one motion explains
@@ -130,7 +133,8 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
             sources = _prune(within, _erode(g, lab))
             reached = _patch_vote(g, N, np.where(lab >= 0, sources, _propagate(within, sources, allowed)),
                                   ~fits.any(1), allowed)
-            lab = np.where(lab >= 0, lab, _vote(P, reached, allowed, k, fill_base=possible is None, fill=lab < 0))
+            lab = np.where(lab >= 0, lab, _vote(P, reached, allowed, k, fill_base=possible is None, fill=lab < 0,
+                                                graph=g))
         else:
             lab = _vote(P, lab, allowed, k, fill_base=possible is None)
         out.append(lab)
@@ -255,10 +259,12 @@ def _patch_vote(graph: csr_matrix, normals: np.ndarray, lab: np.ndarray, free: n
 
 
 def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill_base: bool,
-          fill: np.ndarray | None = None) -> np.ndarray:
+          fill: np.ndarray | None = None, graph: csr_matrix | None = None) -> np.ndarray:
     """Labels (n,) with the undecided (-1) filled by the vote of their k nearest decided points among
     their allowed labels (n, L); -1 when none is allowed, or 0 (the base) when fill_base. fill : (n,) bool,
-    the undecided to fill (default all); the others stay -1."""
+    the undecided to fill (default all); the others stay -1. With no vote for an allowed label: the base
+    where it is allowed, else the label of the nearest decided point among the allowed, along the (n, n)
+    `graph` where it reaches one."""
     lab = lab.copy()
     todo = lab < 0 if fill is None else fill & (lab < 0)
     decided, und = np.flatnonzero(lab >= 0), np.flatnonzero(todo)
@@ -269,6 +275,22 @@ def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill
         for j in range(nb.shape[1]):
             np.add.at(votes, (np.arange(len(und)), lab[decided[nb[:, j]]]), 1.0)
         ok = allowed[und]
+        # no vote for an allowed label: the base where allowed, else the allowed label of the nearest
+        # decided point, along the graph where it joins them (the lowest allowed index gave the storage's
+        # lower drawer's side wall, seen only open, to its top drawer)
+        none = np.flatnonzero(ok.any(1) & ~(votes * ok).any(1) & ~ok[:, 0])
+        if len(none):
+            dist = np.full((len(none), allowed.shape[1]), np.inf)
+            for label in range(1, allowed.shape[1]):
+                mine = np.flatnonzero(lab == label)
+                if len(mine):
+                    far = neighbours.query(cKDTree(points[mine]), points[und[none]])[0]
+                    if graph is not None:
+                        along = dijkstra(graph, directed=False, indices=mine, min_only=True)[und[none]]
+                        far = np.where(np.isfinite(along), along, far + 1e3)
+                    dist[:, label] = far
+            dist[~ok[none]] = np.inf
+            votes[none, np.argmin(dist, 1)] += 1.0
         votes = np.where(ok, votes + 1e-3, -1)  # ties and no votes: the allowed label first
         lab[und] = np.where(ok.any(1), np.argmax(votes, 1), -1)
     if fill_base:

@@ -205,3 +205,27 @@ def test_points_the_graph_does_not_reach_do_not_take_the_label_of_scattered_coin
     assert (lab_e[unseen] == 0).mean() > 0.95
     assert (lab_e[:n_floor][lucky] == 1).all() and (lab_e[:n_floor][seen] == 0).all()
     assert (lab_e[n_floor:] == 1).all()
+
+
+def test_with_no_vote_among_the_nearest_a_point_the_base_cannot_hold_takes_the_nearest_allowed_label():
+    # a drawer's side wall seen only when open (x in [0.30, 0.36)): the other state's visibility rules the
+    # base out, and its k nearest decided points are the body's (base) beside it. Of the two drawers it may
+    # belong to, its own (label 2, its front at x 0.5) is near and the other (label 1) a metre away: the
+    # nearest allowed label wins, not the lowest; along the graph where it joins them
+    x = np.r_[np.arange(0.20, 0.30, 0.01), np.arange(0.30, 0.36, 0.01), np.arange(0.50, 0.60, 0.01),
+              np.arange(1.50, 1.60, 0.01)]
+    points = np.c_[x, np.zeros((len(x), 2))]
+    lab = np.r_[np.zeros(10, int), np.full(6, -1), np.full(10, 2), np.full(10, 1)]
+    allowed = np.ones((len(x), 3), bool)
+    allowed[10:16, 0] = False
+    out = part_labels._vote(points, lab, allowed, k=8, fill_base=False)
+    assert (out[10:16] == 2).all()
+    # a graph that joins the wall to label 1's points only (a chain through them), not to label 2's
+    from scipy.sparse import coo_matrix
+
+    chain = np.r_[np.arange(10, 16), np.arange(26, 36)]
+    a, b = chain[:-1], chain[1:]
+    w = np.abs(x[a] - x[b])
+    graph = coo_matrix((np.r_[w, w], (np.r_[a, b], np.r_[b, a])), shape=(len(x),) * 2).tocsr()
+    out = part_labels._vote(points, lab, allowed, k=8, fill_base=False, graph=graph)
+    assert (out[10:16] == 1).all()
