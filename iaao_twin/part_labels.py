@@ -1,7 +1,10 @@
 """Part labels per point of both states, from the part motions found by moving_parts.
 
 A point that exactly one motion explains (it lands on the other state's surface, normals agreeing, under
-that motion) takes that label. The others (explained by several motions, e.g. a wall a drawer slides
+that motion) takes that label. A moving part's fit must be mutual: where the point it lands on is
+explained by one other motion alone, it is a coincidence and does not count (a drawer's side wall, seen
+only when open, landed on the body's slot face under another drawer's slide: a stripe of that drawer's
+label across the wall cut its mesh in two, and the rear piece was dropped). The others (explained by several motions, e.g. a wall a drawer slides
 along, or by none, e.g. a drawer's inside seen only when it is open) take the label of the nearest
 explained point along the observed surface, among the labels still allowed for them:
 
@@ -112,8 +115,10 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
     Returns (labels_start (n,), labels_end (m,)), -1 = no label allowed.
     """
     inv = [np.linalg.inv(T) for T in motions]
-    fits_s = _fits(ps, ns, cKDTree(qe), ne, motions, tau)
-    fits_e = _fits(qe, ne, cKDTree(ps), ns, inv, tau)
+    tree_s, tree_e = cKDTree(ps), cKDTree(qe)
+    fits_s = _fits(ps, ns, tree_e, ne, motions, tau)
+    fits_e = _fits(qe, ne, tree_s, ns, inv, tau)
+    fits_s, fits_e = _mutual(ps, fits_s, tree_e, fits_e, motions), _mutual(qe, fits_e, tree_s, fits_s, inv)
     possible_s = possible_e = None
     if visibility is not None:
         obs_s, obs_e, T_es, margin = visibility
@@ -148,6 +153,24 @@ def _fits(P: np.ndarray, Pn: np.ndarray, tree_other: cKDTree, Qn: np.ndarray, to
     cabinet's frame they pass."""
     return np.stack([matched(transform_points(T, P), Pn @ T[:3, :3].T, tree_other, Qn, tau, 0.5)
                      for T in to_other], 1)
+
+
+def _mutual(P: np.ndarray, fits: np.ndarray, tree_other: cKDTree, fits_other: np.ndarray,
+            to_other: list[np.ndarray]) -> np.ndarray:
+    """(n, L) bool: fits without the moving parts' (labels >= 1) whose landing point, the other state's
+    point nearest to P (n, 3) moved by to_other[l], fits one other motion only (fits_other (m, L)): a
+    surface that lands on another part's under a foreign motion is a coincidence (the storage's lower
+    drawer's side wall, seen only when open, landed on the body's slot face under the middle drawer's
+    slide, a stripe across it that cut the wall's mesh in two)."""
+    out = fits.copy()
+    for label in range(1, fits.shape[1]):
+        idx = np.flatnonzero(fits[:, label])
+        if len(idx) == 0:
+            continue
+        _, j = neighbours.query(tree_other, transform_points(to_other[label], P[idx]))
+        other = fits_other[j]
+        out[idx[~other[:, label] & (other.sum(1) == 1)], label] = False
+    return out
 
 
 def _possible(points: np.ndarray, fits: np.ndarray, to_other: list[np.ndarray], other_obs: StateImages,

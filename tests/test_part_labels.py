@@ -229,3 +229,23 @@ def test_with_no_vote_among_the_nearest_a_point_the_base_cannot_hold_takes_the_n
     graph = coo_matrix((np.r_[w, w], (np.r_[a, b], np.r_[b, a])), shape=(len(x),) * 2).tocsr()
     out = part_labels._vote(points, lab, allowed, k=8, fill_base=False, graph=graph)
     assert (out[10:16] == 1).all()
+
+
+def test_a_fit_whose_landing_point_another_motion_alone_explains_is_a_coincidence():
+    # end points of a drawer's side wall (label 1's) that label 2's slide happens to carry onto a start
+    # point of the body (explained by the base alone) lose that fit; those it carries onto a start point
+    # of label 2's own, or onto one several motions explain, keep it
+    step = 0.01
+    wall = np.c_[np.arange(9) * step, np.zeros((9, 2))]
+    slide = np.eye(4)
+    slide[0, 3] = -0.13  # start -> end of label 2; its inverse carries end points +0.13 along x
+    start = wall + [0.13, 0.0, 0.0]
+    fits_start = np.zeros((9, 3), bool)
+    fits_start[:3, 0] = True  # the body's face, the base alone
+    fits_start[3:6, 2] = True  # label 2's own surface
+    fits_start[6:, [0, 2]] = True  # explained by both
+    fits_end = np.zeros((9, 3), bool)
+    fits_end[:, 2] = True
+    out = part_labels._mutual(wall, fits_end, cKDTree(start), fits_start, [np.eye(4), np.eye(4),
+                                                                         np.linalg.inv(slide)])
+    assert not out[:3, 2].any() and out[3:, 2].all()
