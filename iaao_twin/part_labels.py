@@ -4,9 +4,10 @@ A point that exactly one motion explains (it lands on the other state's surface,
 that motion) takes that label. A moving part's fit must be mutual: where the point it lands on is
 explained by one other motion alone, it is a coincidence and does not count (a drawer's side wall, seen
 only when open, landed on the body's slot face under another drawer's slide: a stripe of that drawer's
-label across the wall cut its mesh in two, and the rear piece was dropped). The others (explained by several motions, e.g. a wall a drawer slides
-along, or by none, e.g. a drawer's inside seen only when it is open) take the label of the nearest
-explained point along the observed surface, among the labels still allowed for them:
+label across the wall cut its mesh in two, and the rear piece was dropped). The others (explained by
+several motions, e.g. a wall a drawer slides along, or by none, e.g. a drawer's inside seen only when it
+is open) take the label of the nearest explained point along the observed surface, among the labels
+still allowed for them:
 
 - the surface graph joins Gaussians whose pixels are neighbours in some view with no depth jump between
   them, so a label spreads over one rigid body's connected surface and not across the gap to another
@@ -298,24 +299,30 @@ def _vote(points: np.ndarray, lab: np.ndarray, allowed: np.ndarray, k: int, fill
         for j in range(nb.shape[1]):
             np.add.at(votes, (np.arange(len(und)), lab[decided[nb[:, j]]]), 1.0)
         ok = allowed[und]
-        # no vote for an allowed label: the base where allowed, else the allowed label of the nearest
-        # decided point, along the graph where it joins them (the lowest allowed index gave the storage's
-        # lower drawer's side wall, seen only open, to its top drawer)
+        # no vote for an allowed label: the base where allowed, else the nearest voter's allowed label (the
+        # lowest allowed index gave the storage's lower drawer's side wall, seen only open, to its top drawer)
         none = np.flatnonzero(ok.any(1) & ~(votes * ok).any(1) & ~ok[:, 0])
         if len(none):
-            dist = np.full((len(none), allowed.shape[1]), np.inf)
-            for label in range(1, allowed.shape[1]):
-                mine = np.flatnonzero(lab == label)
-                if len(mine):
-                    far = neighbours.query(cKDTree(points[mine]), points[und[none]])[0]
-                    if graph is not None:
-                        along = dijkstra(graph, directed=False, indices=mine, min_only=True)[und[none]]
-                        far = np.where(np.isfinite(along), along, far + 1e3)
-                    dist[:, label] = far
-            dist[~ok[none]] = np.inf
-            votes[none, np.argmin(dist, 1)] += 1.0
+            votes[none, _nearest_label(points, lab, und[none], ok[none], graph)] += 1.0
         votes = np.where(ok, votes + 1e-3, -1)  # ties and no votes: the allowed label first
         lab[und] = np.where(ok.any(1), np.argmax(votes, 1), -1)
     if fill_base:
         lab[todo & (lab < 0)] = 0
     return lab
+
+
+def _nearest_label(points: np.ndarray, lab: np.ndarray, at: np.ndarray, allowed: np.ndarray,
+                   graph: csr_matrix | None = None) -> np.ndarray:
+    """(len(at),) for the points indexed `at`, the moving label (>= 1) among their allowed ones
+    (len(at), L) whose labelled points (lab (n,)) come nearest: along the (n, n) graph where it joins
+    them (a label the graph reaches beats one it does not), else in space (points (n, 3))."""
+    dist = np.full(allowed.shape, np.inf)
+    for label in range(1, allowed.shape[1]):
+        mine = np.flatnonzero(lab == label)
+        if len(mine):
+            dist[:, label] = neighbours.query(cKDTree(points[mine]), points[at])[0]
+            if graph is not None:
+                along = dijkstra(graph, directed=False, indices=mine, min_only=True)[at]
+                dist[:, label] = np.where(np.isfinite(along), along, dist[:, label] + 1e3)
+    dist[~allowed] = np.inf
+    return np.argmin(dist, 1)
