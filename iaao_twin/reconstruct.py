@@ -1073,8 +1073,9 @@ def _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, base_state,
 
         meshes[k] = trimesh.util.concatenate([meshes[k], sw.mesh])
         floor = f", a floor of {sw.n_floor} cells under them" if sw.n_floor else ""
+        closing = f", stopped with it closed {sw.travel:.3g} units further than seen" if sw.travel else ""
         notes.append(f"{j.child}: its walls continued {sw.length:.3g} units into the body along its slide "
-                     f"({sw.n_columns} columns no camera saw{floor}; see slide_walls)")
+                     f"({sw.n_columns} columns no camera saw{floor}{closing}; see slide_walls)")
 
 
 def _line_cavities(meshes, data, lab_s, lab_e, T_se, base_pts, base_rgb, base_views, voxel, names, joints,

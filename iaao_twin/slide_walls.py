@@ -42,8 +42,16 @@ bottom has no seen end to continue. A row of cells across the continued cells' s
 bottom's, where it was seen; else the lowest continued cell's) is marched back like the walls, from the
 part's rearmost surface in each cell (its front's inside) to the walls' end, and stops where a view saw
 through (the built-in storage's two lower drawers: CD-m 9.11 / 6.05 with the walls
-alone, 1.69 / 0.47 with the floor). Where a drawer was never seen at its most closed, its
-length is not known: the walls run to the body's back (the storage's middle drawer: 7 cm longer than it).
+alone, 1.69 / 0.47 with the floor).
+
+Where a drawer was never seen at its most closed and nothing seen ends it (no back of its own), its
+columns run to the body's panels with the part where it was seen most closed, as much too far as it could
+still close (the storage's middle drawer, 5 cm open at the start: 7 cm too long). A closed drawer's front
+rests on the body's rim, so the columns are marched again with the part closed that much further: from its
+front panel's rear face to the body's rim (base points facing out of the body, within the part's outline,
+behind that face; `_closing_travel`). Over 45 slides of the benches' default captures that estimate was
+within 1 cm of the true travel on 28 (the storage's middle drawer 0.045 for 0.05, 12085's racks 0.097 for
+0.105); 12085's noisy rack's walls end 3.9 voxels past its back instead of 19.7.
 """
 
 from __future__ import annotations
@@ -76,6 +84,7 @@ class SlideWallsConfig:
     rising_cos: float = 0.9  # with `up`: a part sticking out this close to up rises out of the body's top
     static_radius_voxels: float = 2.0  # a base point with one of another state's this close was seen static
     min_back_share: float = 0.1  # the part's own back: a panel holding this share of its surface across the slide
+    min_rim_points: int = 20  # the closing travel: points the front's rear face and the body's rim each need
 
 
 @dataclass
@@ -93,6 +102,7 @@ class SlideWalls:
     length: float  # the median column's length behind its seen end (metres)
     n_columns: int  # cross-section cells of the walls continued
     n_floor: int = 0  # cells of the floor under them (a horizontal slide with `up` given)
+    travel: float = 0.0  # how much further than seen the part could close, where its columns were stopped
 
 
 def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray, base_normals: np.ndarray,
@@ -126,6 +136,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         return None
     offsets = np.array([v.offset * (d @ out) for v in views])  # along out
     closed, opened = float(offsets.min()), views[int(np.argmax(offsets))]
+    at = [closed]  # where the part is when base panels stop a column: most closed (as seen, or further)
     e1, e2 = perpendicular_basis(out)
     s = X @ out
     uv = np.stack([X @ e1, X @ e2], 1)
@@ -168,7 +179,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         """(len(P),) bool: a base surface across the slide is at P with the part at its most closed."""
         if stop_tree is None:
             return np.zeros(len(P), bool)
-        return np.isfinite(neighbours.query(stop_tree, P + closed * out, distance_upper_bound=radius)[0])
+        return np.isfinite(neighbours.query(stop_tree, P + at[0] * out, distance_upper_bound=radius)[0])
 
     def own_panel(P):
         """(len(P),) bool: one of the part's own panels across the slide is at P (a drawer's back)."""
@@ -179,26 +190,47 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     k = np.arange(1, max_steps + 1)
     P = (centres[:, None, :] + (s_end[:, None, None] - k[None, :, None] * voxel) * out).reshape(-1, 3)
     shape2 = (len(ci), max_steps)
-    panel = base_panel(P).reshape(shape2)
+    see = unseen(P).reshape(shape2)
+    own = np.zeros(shape2, bool)
     # a column also ends at the part's own panel across it, past the rounded rim where its wall was cut
-    panel[:, cfg.own_skip_voxels:] |= own_panel(P).reshape(shape2)[:, cfg.own_skip_voxels:]
-    allowed = unseen(P).reshape(shape2) & ~panel
-    length = np.where(allowed.all(1), max_steps, np.argmin(allowed, axis=1))
-    long = length >= cfg.min_length_voxels
-    # a column must end inside the body: one that ran out of it met nothing that held the part's end.
-    # When many do, nothing says where the part ends (a cap's skirt continued down the inside of its
-    # bottle, which no camera sees either: 48 of 77 ran out on 3763; none on the drawers)
-    ran_out = long & (length >= max_steps)
-    if ran_out.sum() > cfg.max_ran_out * long.sum():
-        return None
-    reach = long & ~ran_out
-    if reach.mean() < cfg.min_columns:
+    own[:, cfg.own_skip_voxels:] = own_panel(P).reshape(shape2)[:, cfg.own_skip_voxels:]
+
+    def columns():
+        """Each column's length (voxels), which reach the body's inside, and whether the walls hold."""
+        allowed = see & ~own & ~base_panel(P).reshape(shape2)
+        length = np.where(allowed.all(1), max_steps, np.argmin(allowed, axis=1))
+        long = length >= cfg.min_length_voxels
+        # a column must end inside the body: one that ran out of it met nothing that held the part's end.
+        # When many do, nothing says where the part ends (a cap's skirt continued down the inside of its
+        # bottle, which no camera sees either: 48 of 77 ran out on 3763; none on the drawers)
+        ran_out = long & (length >= max_steps)
+        reach = long & ~ran_out
+        holds = ran_out.sum() <= cfg.max_ran_out * long.sum() and reach.mean() >= cfg.min_columns
+        return length, reach, holds
+
+    length, reach, holds = columns()
+    if not holds:
         return None
     # the walls end together: at the part's own panel across them behind their seen ends (a drawer's
     # back, seen from above), else at the median of the reaching columns' ends
-    s_back = float(np.median(s_end[reach] - length[reach] * voxel))
     s_own = _own_back(s[across], float(np.median(s_end[reach])) - cfg.min_length_voxels * voxel, voxel,
                       cfg.min_back_share)
+    travel = 0.0
+    if s_own is None:
+        # nothing seen ends the part: its columns stop at the body's panels with the part fully closed,
+        # its front on the body's rim, not where it was seen most closed (see the module docstring)
+        travel = _closing_travel(s + closed, mesh.face_normals[face] @ out, uv, B, Bn, out, voxel,
+                                 cfg.stop_cos, cfg.min_rim_points)
+        if travel > voxel:
+            at[0] = closed - travel
+            length2, reach2, holds2 = columns()
+            if holds2:
+                length, reach = length2, reach2
+            else:
+                at[0], travel = closed, 0.0
+        else:
+            travel = 0.0
+    s_back = float(np.median(s_end[reach] - length[reach] * voxel))
     if s_own is not None:
         s_back = max(s_back, s_own)
     steps = np.clip(np.floor((s_end - s_back) / voxel + 1e-6), 0, length).astype(int) * reach
@@ -252,7 +284,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         walls.visual.vertex_colors = colors[nn]
     return SlideWalls(mesh=walls, length=float(np.median(wall_steps[wall_steps > 0]) * voxel)
                       if wall_steps.any() else 0.0, n_columns=int(np.count_nonzero(wall_steps)),
-                      n_floor=int(np.count_nonzero(f_steps)))
+                      n_floor=int(np.count_nonzero(f_steps)), travel=travel)
 
 
 def _seen_static(B: np.ndarray, state: np.ndarray, radius: float) -> np.ndarray:
@@ -420,3 +452,29 @@ def _squares(c: np.ndarray, axis: int, side: int) -> np.ndarray:
     if (side < 0) != (axis == 1):  # du x dv along +axis for axes 0 and 2, -axis for 1
         du, dv = dv, du
     return np.stack([c, c + du, c + du + dv, c + dv], 1)
+
+
+def _closing_travel(s_closed: np.ndarray, along: np.ndarray, uv: np.ndarray, B: np.ndarray, Bn: np.ndarray,
+                    out: np.ndarray, voxel: float, min_cos: float, min_points: int) -> float:
+    """How much further than where it was seen most closed the part could close (metres, >= 0).
+
+    The part's surface samples: s_closed (n,) their positions along `out` with the part most closed, along
+    (n,) their normals . out, uv (n, 2) their places across the slide (perpendicular_basis(out)). A closed
+    front rests on the body's rim: from the front panel's rear face (the median position of the samples
+    facing back into the body, along < -min_cos, in the part's front quarter) to the rim (the 0.98 quantile
+    of the base points B (m, 3), normals Bn, that face out of the body within the part's outline and lie
+    behind that face, up to 2 voxels in front of it). 0 when either has fewer than min_points points.
+    """
+    length = s_closed.max() - s_closed.min()
+    rear = (along < -min_cos) & (s_closed > s_closed.max() - 0.25 * length)
+    if rear.sum() < min_points:
+        return 0.0
+    s_rear = float(np.median(s_closed[rear]))
+    e1, e2 = perpendicular_basis(out)
+    uv_b = np.stack([B @ e1, B @ e2], 1)
+    lo, hi = np.quantile(uv, 0.01, axis=0), np.quantile(uv, 0.99, axis=0)
+    s_b = B @ out
+    rim = np.all((uv_b >= lo) & (uv_b <= hi), axis=1) & (Bn @ out > min_cos) & (s_b < s_rear + 2 * voxel)
+    if rim.sum() < min_points:
+        return 0.0
+    return max(0.0, s_rear - float(np.quantile(s_b[rim], 0.98)))

@@ -192,6 +192,28 @@ def _translation(t, axis=0):
     return T
 
 
+def test_the_closing_travel_runs_from_the_fronts_rear_face_to_the_bodys_rim():
+    from iaao_twin.joints import perpendicular_basis
+    from iaao_twin.slide_walls import _closing_travel
+
+    body, drawer = _cabinet()  # closed, the drawer's front (x 0.2 to 0.22) rests on the body's rim (x = 0.2)
+    out = np.array([1.0, 0, 0])
+    B, bf = _samples(body)
+    Bn = trimesh.util.concatenate(body).face_normals[bf]
+    for opened in (0.0, 0.05, 0.12):
+        X, xf = _samples(_moved(drawer, (opened, 0, 0)))
+        along = trimesh.util.concatenate(drawer).face_normals[xf] @ out
+        e1, e2 = perpendicular_basis(out)
+        t = _closing_travel(X @ out, along, np.stack([X @ e1, X @ e2], 1), B, Bn, out, VOXEL, 0.7, 20)
+        assert abs(t - opened) < 0.5 * VOXEL, (opened, t)
+    # a part with no rear-facing front (a plate) has no measure
+    plate = [box_between((0.25, -0.2, 0.01), (0.27, 0.2, 0.28))]
+    X, xf = _samples(plate)
+    along = np.zeros(len(X))
+    e1, e2 = perpendicular_basis(out)
+    assert _closing_travel(X @ out, along, np.stack([X @ e1, X @ e2], 1), B, Bn, out, VOXEL, 0.7, 20) == 0.0
+
+
 def test_a_drawers_own_back_is_a_panel_not_stray_pieces():
     from iaao_twin.slide_walls import _own_back
 
@@ -201,3 +223,32 @@ def test_a_drawers_own_back_is_a_panel_not_stray_pieces():
     stray = rng.uniform(-0.10, 0.10, 60)  # pieces of the body labelled with the drawer, spread out
     assert abs(_own_back(np.r_[front, back, stray], 0.1, 0.008, 0.1) - (-0.20)) < 0.005
     assert _own_back(np.r_[front, stray], 0.2, 0.008, 0.1) is None
+
+
+def test_a_drawer_never_seen_closed_stops_where_the_body_holds_it_closed(tmp_path):
+    # a covered drawer as deep as the cabinet (its back at x = -0.18 closed, the body's back panel's inside
+    # at -0.19), seen 5 and 13 cm open: nothing seen ends it, and its walls run to the body's back with the
+    # drawer where it was seen most closed, 5 cm too far; its front rests on the body's rim at x = 0.2
+    # closed, so its columns stop with the drawer closed those 5 cm further, at its back
+    body, _ = _cabinet()
+    panels = [((0.2, -0.2, 0.01), (0.22, 0.2, 0.28)), ((-0.18, -0.18, 0.04), (0.2, -0.17, 0.26)),
+              ((-0.18, 0.17, 0.04), (0.2, 0.18, 0.26)), ((-0.18, -0.18, 0.04), (0.2, 0.18, 0.05)),
+              ((-0.18, -0.18, 0.04), (-0.17, 0.18, 0.26)), ((-0.18, -0.18, 0.25), (0.2, 0.18, 0.26))]
+    drawer = [box_between(lo, hi) for lo, hi in panels]  # front, sides, bottom, back, lid
+    start = _views([body, drawer], [(0, 0, 0), (0.05, 0, 0)])
+    end = _views([body, drawer], [(0, 0, 0), (0.13, 0, 0)])
+    # part_mesh works in the start world: the drawer's start place is 5 cm open
+    seen = _seen_mesh(tmp_path, start, end, _translation(-0.08))
+    bp, bf = _samples(body)
+    bn = trimesh.util.concatenate(body).face_normals[bf]
+    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08), 0.08)]
+    sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL)
+    assert sw is not None
+    assert abs(sw.travel - 0.05) < 1.5 * VOXEL  # 0.049 measured
+    # the drawer's back at the start is at x -0.13: its walls end there (-0.128 measured)
+    assert abs(sw.mesh.vertices[:, 0].min() - (-0.13)) < 2 * VOXEL
+    # without the rim's measure they run on to the body's back panel
+    as_seen = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL,
+                          config=SlideWallsConfig(min_rim_points=10**9))
+    assert as_seen is not None and as_seen.travel == 0.0
+    assert as_seen.mesh.vertices[:, 0].min() < -0.17
