@@ -66,11 +66,12 @@ def _cabinet():
     return body, drawer
 
 
-def _drawer_open_8cm(tmp_path, body, drawer):
-    """The drawer closed at the start and slid 8 cm along +x at the end: (its TSDF mesh over both states,
-    body samples (n, 3) and their normals (n, 3), the two StateViews)."""
-    start = _views([body, drawer], [(0, 0, 0), (0, 0, 0)])
-    end = _views([body, drawer], [(0, 0, 0), (0.08, 0, 0)])
+def _drawer_open_8cm(tmp_path, body, drawer, at_start=0.0):
+    """The drawer open `at_start` along +x at the start (part_mesh's start world has it there) and 8 cm
+    further at the end: (its TSDF mesh over both states, body samples (n, 3) and their normals (n, 3), the
+    two StateViews)."""
+    start = _views([body, drawer], [(0, 0, 0), (at_start, 0, 0)])
+    end = _views([body, drawer], [(0, 0, 0), (at_start + 0.08, 0, 0)])
     seen = _seen_mesh(tmp_path, start, end, _translation(-0.08))
     bp, bf = _samples(body)
     bn = trimesh.util.concatenate(body).face_normals[bf]
@@ -235,13 +236,7 @@ def test_a_drawer_never_seen_closed_stops_where_the_body_holds_it_closed(tmp_pat
               ((-0.18, 0.17, 0.04), (0.2, 0.18, 0.26)), ((-0.18, -0.18, 0.04), (0.2, 0.18, 0.05)),
               ((-0.18, -0.18, 0.04), (-0.17, 0.18, 0.26)), ((-0.18, -0.18, 0.25), (0.2, 0.18, 0.26))]
     drawer = [box_between(lo, hi) for lo, hi in panels]  # front, sides, bottom, back, lid
-    start = _views([body, drawer], [(0, 0, 0), (0.05, 0, 0)])
-    end = _views([body, drawer], [(0, 0, 0), (0.13, 0, 0)])
-    # part_mesh works in the start world: the drawer's start place is 5 cm open
-    seen = _seen_mesh(tmp_path, start, end, _translation(-0.08))
-    bp, bf = _samples(body)
-    bn = trimesh.util.concatenate(body).face_normals[bf]
-    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08), 0.08)]
+    seen, bp, bn, views = _drawer_open_8cm(tmp_path, body, drawer, at_start=0.05)
     sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL)
     assert sw is not None
     assert abs(sw.travel - 0.05) < 1.5 * VOXEL  # 0.049 measured
