@@ -12,9 +12,10 @@ of the more open state that saw the end, more saw the place just behind it cover
 the part's own (behind a drawer's back, seen from above, the part covers itself). From each such end a
 column is marched backwards, a voxel at a time, and stops where
 - a view of either state saw through the place (the column placed as the part was in that state);
-- a base surface across the slide lies there with the part at its most closed: it cannot pass through
-  the body (the inside of the body's back panel, a lid's pot). A base surface that only one state saw
-  (no base point of the other state near it) stops nothing: it may be the part's own, labelled base (20411
+- a base surface across the slide lies there with the part at its most closed (as seen, or fully closed
+  where nothing seen ends it: see below): it cannot pass through the body (the inside of the body's back
+  panel, a lid's pot). A base surface that only one state saw (no base point of the other state near it)
+  stops nothing: it may be the part's own, labelled base (20411
   with depth noise: the open drawer's back, seen from above and labelled base, stopped the columns of one
   side wall 19 cm short, CD-m 3.76; 1.67 without it, the walls running on to the body's back; stopping
   a column only where such a surface stood in its state gave 0.79, but 12085's rack, whose noisy wires
@@ -176,7 +177,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         return ok
 
     def base_panel(P):
-        """(len(P),) bool: a base surface across the slide is at P with the part at its most closed."""
+        """(len(P),) bool: a base surface across the slide is at P with the part at at[0] (most closed)."""
         if stop_tree is None:
             return np.zeros(len(P), bool)
         return np.isfinite(neighbours.query(stop_tree, P + at[0] * out, distance_upper_bound=radius)[0])
