@@ -137,7 +137,6 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         return None
     offsets = np.array([v.offset * (d @ out) for v in views])  # along out
     closed, opened = float(offsets.min()), views[int(np.argmax(offsets))]
-    at = [closed]  # where the part is when base panels stop a column: most closed (as seen, or further)
     e1, e2 = perpendicular_basis(out)
     s = X @ out
     uv = np.stack([X @ e1, X @ e2], 1)
@@ -164,7 +163,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     if base_state is not None:
         facing &= _seen_static(B, np.asarray(base_state), cfg.static_radius_voxels * voxel)
     stop_tree = cKDTree(B[facing]) if facing.any() else None
-    across = np.abs(mesh.face_normals[face] @ out) >= cfg.stop_cos  # the part's own panels across the slide
+    facing_out = mesh.face_normals[face] @ out  # (n,) each sample's normal . out
+    across = np.abs(facing_out) >= cfg.stop_cos  # the part's own panels across the slide
     own_tree = cKDTree(X[across]) if across.any() else None
     radius = cfg.stop_radius_voxels * voxel
 
@@ -176,11 +176,12 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
                                   dropouts="unknown")[0] < cfg.min_free
         return ok
 
-    def base_panel(P):
-        """(len(P),) bool: a base surface across the slide is at P with the part at at[0] (most closed)."""
+    def base_panel(P, at):
+        """(len(P),) bool: a base surface across the slide is at P with the part moved to `at` along out
+        (its most closed place: as seen, or fully closed)."""
         if stop_tree is None:
             return np.zeros(len(P), bool)
-        return np.isfinite(neighbours.query(stop_tree, P + at[0] * out, distance_upper_bound=radius)[0])
+        return np.isfinite(neighbours.query(stop_tree, P + at * out, distance_upper_bound=radius)[0])
 
     def own_panel(P):
         """(len(P),) bool: one of the part's own panels across the slide is at P (a drawer's back)."""
@@ -196,9 +197,10 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     # a column also ends at the part's own panel across it, past the rounded rim where its wall was cut
     own[:, cfg.own_skip_voxels:] = own_panel(P).reshape(shape2)[:, cfg.own_skip_voxels:]
 
-    def columns():
-        """Each column's length (voxels), which reach the body's inside, and whether the walls hold."""
-        allowed = see & ~own & ~base_panel(P).reshape(shape2)
+    def columns(at):
+        """Each column's length (voxels), which reach the body's inside, and whether the walls hold, with
+        the part at `at` for the base's panels."""
+        allowed = see & ~own & ~base_panel(P, at).reshape(shape2)
         length = np.where(allowed.all(1), max_steps, np.argmin(allowed, axis=1))
         long = length >= cfg.min_length_voxels
         # a column must end inside the body: one that ran out of it met nothing that held the part's end.
@@ -209,28 +211,22 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         holds = ran_out.sum() <= cfg.max_ran_out * long.sum() and reach.mean() >= cfg.min_columns
         return length, reach, holds
 
-    length, reach, holds = columns()
+    at = closed
+    length, reach, holds = columns(at)
     if not holds:
         return None
     # the walls end together: at the part's own panel across them behind their seen ends (a drawer's
     # back, seen from above), else at the median of the reaching columns' ends
     s_own = _own_back(s[across], float(np.median(s_end[reach])) - cfg.min_length_voxels * voxel, voxel,
                       cfg.min_back_share)
-    travel = 0.0
     if s_own is None:
         # nothing seen ends the part: its columns stop at the body's panels with the part fully closed,
         # its front on the body's rim, not where it was seen most closed (see the module docstring)
-        travel = _closing_travel(s + closed, mesh.face_normals[face] @ out, uv, B, Bn, out, voxel,
-                                 cfg.stop_cos, cfg.min_rim_points)
+        travel = _closing_travel(s + closed, facing_out, uv, B, Bn, out, voxel, cfg.stop_cos, cfg.min_rim_points)
         if travel > voxel:
-            at[0] = closed - travel
-            length2, reach2, holds2 = columns()
+            length2, reach2, holds2 = columns(closed - travel)
             if holds2:
-                length, reach = length2, reach2
-            else:
-                at[0], travel = closed, 0.0
-        else:
-            travel = 0.0
+                length, reach, at = length2, reach2, closed - travel
     s_back = float(np.median(s_end[reach] - length[reach] * voxel))
     if s_own is not None:
         s_back = max(s_back, s_own)
@@ -250,7 +246,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
             k2 = np.arange(1, max_steps + 1)
             fc = (lo + (np.stack([fi, fj], 1) + 0.5) * voxel) @ np.stack([e1, e2])
             Pf = (fc[:, None, :] + (fs[:, None, None] - k2[None, :, None] * voxel) * out).reshape(-1, 3)
-            ok_f = (unseen(Pf) & ~base_panel(Pf)).reshape(len(fi), max_steps)
+            ok_f = (unseen(Pf) & ~base_panel(Pf, at)).reshape(len(fi), max_steps)
             f_len = np.where(ok_f.all(1), max_steps, np.argmin(ok_f, axis=1))
             f_steps = np.clip(np.floor((fs - s_back) / voxel + 1e-6), 0, f_len).astype(int)
             ci, cj = np.r_[ci, fi], np.r_[cj, fj]
@@ -258,7 +254,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     bi, bj = np.nonzero(back)
     bcentres = (lo + (np.stack([bi, bj], 1) + 0.5) * voxel) @ np.stack([e1, e2])
     Pb = bcentres + (s_back - 0.5 * voxel) * out
-    ok_back = unseen(Pb) & ~base_panel(Pb)
+    ok_back = unseen(Pb) & ~base_panel(Pb, at)
     # layer m spans s in [s_top - (m + 1) voxel, s_top - m voxel]
     s_top = float(s_end.max())
     layer = lambda x: np.floor((s_top - x) / voxel + 1e-6).astype(int)  # noqa: E731
@@ -285,7 +281,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         walls.visual.vertex_colors = colors[nn]
     return SlideWalls(mesh=walls, length=float(np.median(wall_steps[wall_steps > 0]) * voxel)
                       if wall_steps.any() else 0.0, n_columns=int(np.count_nonzero(wall_steps)),
-                      n_floor=int(np.count_nonzero(f_steps)), travel=travel)
+                      n_floor=int(np.count_nonzero(f_steps)), travel=closed - at)
 
 
 def _seen_static(B: np.ndarray, state: np.ndarray, radius: float) -> np.ndarray:
