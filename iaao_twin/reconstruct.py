@@ -1058,7 +1058,8 @@ def _slides(joints, names, meshes):
 
 def _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, base_state, T_se, voxel, names, joints, notes,
                      up=None) -> None:
-    """Add to each sliding part's mesh the walls it hid inside the body (slide_walls), in place; base_pts /
+    """Add to each sliding part's mesh the walls it hid inside the body (slide_walls), in place, and widen its
+    joint's limit to the place where the body holds it fully closed when that is further than seen; base_pts /
     base_nrm (n, 3): the base's points and normals of both states, start world; base_state (n,): 0 start,
     1 end; up: the world's up with gravity (a horizontal slide's floor), else None."""
     for j, k in _slides(joints, names, meshes):
@@ -1073,7 +1074,12 @@ def _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, base_state,
 
         meshes[k] = trimesh.util.concatenate([meshes[k], sw.mesh])
         floor = f", a floor of {sw.n_floor} cells under them" if sw.n_floor else ""
-        closing = f", stopped with it closed {sw.travel:.3g} units further than seen" if sw.travel else ""
+        closing = ""
+        if sw.travel:  # the body holds it closed further than seen: its joint's range reaches that place
+            closed = j.value_start + sw.closed_offset
+            j.limit = (min(*j.limit, closed), max(*j.limit, closed))
+            closing = (f", stopped with it closed {sw.travel:.3g} units further than seen, where its joint's "
+                       f"range now ends")
         notes.append(f"{j.child}: its walls continued {sw.length:.3g} units into the body along its slide "
                      f"({sw.n_columns} columns no camera saw{floor}{closing}; see slide_walls)")
 

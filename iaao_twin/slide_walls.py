@@ -104,6 +104,7 @@ class SlideWalls:
     n_columns: int  # cross-section cells of the walls continued
     n_floor: int = 0  # cells of the floor under them (a horizontal slide with `up` given)
     travel: float = 0.0  # how much further than seen the part could close, where its columns were stopped
+    closed_offset: float = 0.0  # the part's displacement along `direction` from the start at that place
 
 
 def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray, base_normals: np.ndarray,
@@ -222,7 +223,9 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     if s_own is None:
         # nothing seen ends the part: its columns stop at the body's panels with the part fully closed,
         # its front on the body's rim, not where it was seen most closed (see the module docstring)
-        travel = _closing_travel(s + closed, facing_out, uv, B, Bn, out, voxel, cfg.stop_cos, cfg.min_rim_points)
+        state = np.zeros(len(B), int) if base_state is None else np.asarray(base_state)
+        travel = _closing_travel(s + closed, facing_out, uv, B, Bn, state, out, voxel, cfg.stop_cos,
+                                 cfg.min_rim_points)
         if travel > voxel:
             length2, reach2, holds2 = columns(closed - travel)
             if holds2:
@@ -281,7 +284,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         walls.visual.vertex_colors = colors[nn]
     return SlideWalls(mesh=walls, length=float(np.median(wall_steps[wall_steps > 0]) * voxel)
                       if wall_steps.any() else 0.0, n_columns=int(np.count_nonzero(wall_steps)),
-                      n_floor=int(np.count_nonzero(f_steps)), travel=closed - at)
+                      n_floor=int(np.count_nonzero(f_steps)), travel=closed - at,
+                      closed_offset=float(at * (d @ out)))
 
 
 def _seen_static(B: np.ndarray, state: np.ndarray, radius: float) -> np.ndarray:
@@ -452,18 +456,30 @@ def _squares(c: np.ndarray, axis: int, side: int) -> np.ndarray:
 
 
 def _closing_travel(s_closed: np.ndarray, along: np.ndarray, uv: np.ndarray, B: np.ndarray, Bn: np.ndarray,
-                    out: np.ndarray, voxel: float, min_cos: float, min_points: int) -> float:
+                    state: np.ndarray, out: np.ndarray, voxel: float, min_cos: float, min_points: int) -> float:
     """How much further than where it was seen most closed the part could close (metres, >= 0).
 
     The part's surface samples: s_closed (n,) their positions along `out` with the part most closed, along
     (n,) their normals . out, uv (n, 2) their places across the slide (perpendicular_basis(out)). A closed
-    front rests on the body's rim: from the front panel's rear face (the median position of the samples
-    facing back into the body, along < -min_cos, in the part's front quarter) to the rim (the 0.98 quantile
-    of the base points B (m, 3), normals Bn, that face out of the body within the part's outline and lie
-    behind that face, up to 2 voxels in front of it). 0 when either has fewer than min_points points.
+    front rests on the body's rim: from the front panel's rear face to the rim. The front panel's face is
+    the densest voxel slab of the samples facing out (along > min_cos) in the part's front half: a handle
+    stands in front of it, and its rear face, not the panel's, lay in the front quarter of a part whose
+    hidden walls were not yet continued (the built-in storage's middle drawer at 32 x 256 px: 0.070 for
+    0.05). The rear face is the median position of the samples facing back into the body (along <
+    -min_cos) within a quarter of the part's length behind that face (the slab's median). The rim: the base points B (m, 3),
+    normals Bn, that face out of the body within the part's outline and lie behind the rear face (up to 2
+    voxels in front of it), their 0.98 quantile taken per state (state (m,): where each was seen) and the
+    least of those kept, since the body's rim is where both states saw it (the same drawer: 93 base points
+    of the end state only, at the outline's sides 0.5-2 cm in front of the rim). 0 when the front, its rear
+    face or every state's rim has fewer than min_points points.
     """
     length = s_closed.max() - s_closed.min()
-    rear = (along < -min_cos) & (s_closed > s_closed.max() - 0.25 * length)
+    front = (along > min_cos) & (s_closed > s_closed.max() - 0.5 * length)
+    if front.sum() < min_points:
+        return 0.0
+    slab = np.floor((s_closed[front] - s_closed.min()) / voxel).astype(int)
+    s_face = float(np.median(s_closed[front][slab == np.argmax(np.bincount(slab))]))
+    rear = (along < -min_cos) & (s_closed < s_face) & (s_closed >= s_face - 0.25 * length)
     if rear.sum() < min_points:
         return 0.0
     s_rear = float(np.median(s_closed[rear]))
@@ -472,6 +488,8 @@ def _closing_travel(s_closed: np.ndarray, along: np.ndarray, uv: np.ndarray, B: 
     lo, hi = np.quantile(uv, 0.01, axis=0), np.quantile(uv, 0.99, axis=0)
     s_b = B @ out
     rim = np.all((uv_b >= lo) & (uv_b <= hi), axis=1) & (Bn @ out > min_cos) & (s_b < s_rear + 2 * voxel)
-    if rim.sum() < min_points:
+    ends = [np.quantile(s_b[rim & (state == k)], 0.98) for k in np.unique(state)
+            if np.count_nonzero(rim & (state == k)) >= min_points]
+    if not ends:
         return 0.0
-    return max(0.0, s_rear - float(np.quantile(s_b[rim], 0.98)))
+    return max(0.0, s_rear - float(min(ends)))

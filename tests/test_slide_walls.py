@@ -199,20 +199,37 @@ def test_the_closing_travel_runs_from_the_fronts_rear_face_to_the_bodys_rim():
 
     body, drawer = _cabinet()  # closed, the drawer's front (x 0.2 to 0.22) rests on the body's rim (x = 0.2)
     out = np.array([1.0, 0, 0])
+    e1, e2 = perpendicular_basis(out)
     B, bf = _samples(body)
     Bn = trimesh.util.concatenate(body).face_normals[bf]
+    one_state = np.zeros(len(B), int)
+
+    def travel(panels, opened, B=B, Bn=Bn, state=one_state):
+        X, xf = _samples(_moved(panels, (opened, 0, 0)))
+        along = trimesh.util.concatenate(panels).face_normals[xf] @ out
+        return _closing_travel(X @ out, along, np.stack([X @ e1, X @ e2], 1), B, Bn, state, out, VOXEL, 0.7, 20)
+
     for opened in (0.0, 0.05, 0.12):
-        X, xf = _samples(_moved(drawer, (opened, 0, 0)))
-        along = trimesh.util.concatenate(drawer).face_normals[xf] @ out
-        e1, e2 = perpendicular_basis(out)
-        t = _closing_travel(X @ out, along, np.stack([X @ e1, X @ e2], 1), B, Bn, out, VOXEL, 0.7, 20)
-        assert abs(t - opened) < 0.5 * VOXEL, (opened, t)
+        assert abs(travel(drawer, opened) - opened) < 0.5 * VOXEL, opened
+    # as seen before its hidden walls are continued: the front, the first 6 cm of its sides and bottom, and
+    # a bar handle 3 cm in front of the front; the handle's rear face is not the panel's (0.10 before)
+    seen = [box_between((0.2, -0.2, 0.01), (0.22, 0.2, 0.28)), box_between((0.14, -0.18, 0.04), (0.2, -0.17, 0.26)),
+            box_between((0.14, 0.17, 0.04), (0.2, 0.18, 0.26)), box_between((0.14, -0.18, 0.04), (0.2, 0.18, 0.05)),
+            box_between((0.25, -0.08, 0.14), (0.26, 0.08, 0.16)), box_between((0.22, -0.08, 0.14), (0.25, -0.07, 0.16)),
+            box_between((0.22, 0.07, 0.14), (0.25, 0.08, 0.16))]
+    assert abs(travel(seen, 0.05) - 0.05) < 0.5 * VOXEL
+    # base points seen in one state only, 1.5 cm in front of the rim at the outline's sides (a neighbour's
+    # edges labelled base): the rim is where both states saw it (0.035 with them)
+    strip, sf = _samples([box_between((0.2, -0.2, 0.0), (0.215, -0.19, 0.3))], 2000)
+    B2, Bn2 = np.r_[B, B, strip], np.r_[Bn, Bn, np.tile(out, (len(strip), 1))]
+    state = np.r_[np.zeros(len(B), int), np.ones(len(B) + len(strip), int)]
+    assert abs(travel(drawer, 0.05, B2, Bn2, state) - 0.05) < 0.5 * VOXEL
     # a part with no rear-facing front (a plate) has no measure
     plate = [box_between((0.25, -0.2, 0.01), (0.27, 0.2, 0.28))]
     X, xf = _samples(plate)
     along = np.zeros(len(X))
-    e1, e2 = perpendicular_basis(out)
-    assert _closing_travel(X @ out, along, np.stack([X @ e1, X @ e2], 1), B, Bn, out, VOXEL, 0.7, 20) == 0.0
+    assert _closing_travel(X @ out, along, np.stack([X @ e1, X @ e2], 1), B, Bn, one_state, out, VOXEL, 0.7,
+                           20) == 0.0
 
 
 def test_a_drawers_own_back_is_a_panel_not_stray_pieces():
@@ -240,10 +257,15 @@ def test_a_drawer_never_seen_closed_stops_where_the_body_holds_it_closed(tmp_pat
     sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL)
     assert sw is not None
     assert abs(sw.travel - 0.05) < 1.5 * VOXEL  # 0.049 measured
+    assert abs(sw.closed_offset - (-0.05)) < 1.5 * VOXEL  # fully closed: 5 cm back along +x from the start
+    # the same slide given the other way round: the closed place is then +5 cm along the direction
+    flipped = [StateView(v.images, v.labels, v.T_obs_from_start, -v.offset) for v in views]
+    sw_flipped = slide_walls(seen, 1, np.array([-1.0, 0, 0]), bp, bn, flipped, VOXEL)
+    assert sw_flipped is not None and abs(sw_flipped.closed_offset - 0.05) < 1.5 * VOXEL
     # the drawer's back at the start is at x -0.13: its walls end there (-0.128 measured)
     assert abs(sw.mesh.vertices[:, 0].min() - (-0.13)) < 2 * VOXEL
     # without the rim's measure they run on to the body's back panel
     as_seen = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL,
                           config=SlideWallsConfig(min_rim_points=10**9))
-    assert as_seen is not None and as_seen.travel == 0.0
+    assert as_seen is not None and as_seen.travel == 0.0 and as_seen.closed_offset == 0.0
     assert as_seen.mesh.vertices[:, 0].min() < -0.17
