@@ -232,6 +232,32 @@ def test_the_closing_travel_runs_from_the_fronts_rear_face_to_the_bodys_rim():
                            20) == 0.0
 
 
+def test_a_slides_joint_range_reaches_where_the_body_holds_it_closed(tmp_path):
+    # reconstruct's step after the part meshes: the same covered drawer seen 5 and 13 cm open; its joint
+    # (value 0 at the start, 0.08 at the end) gets a range from about -0.05, where it is fully closed
+    from types import SimpleNamespace
+
+    from iaao_twin.joints import Joint
+    from iaao_twin.reconstruct import _continue_slides
+
+    body, _ = _cabinet()
+    panels = [((0.2, -0.2, 0.01), (0.22, 0.2, 0.28)), ((-0.18, -0.18, 0.04), (0.2, -0.17, 0.26)),
+              ((-0.18, 0.17, 0.04), (0.2, 0.18, 0.26)), ((-0.18, -0.18, 0.04), (0.2, 0.18, 0.05)),
+              ((-0.18, -0.18, 0.04), (-0.17, 0.18, 0.26)), ((-0.18, -0.18, 0.25), (0.2, 0.18, 0.26))]
+    drawer = [box_between(lo, hi) for lo, hi in panels]
+    seen, bp, bn, views = _drawer_open_8cm(tmp_path, body, drawer, at_start=0.05)
+    data = {"start": SimpleNamespace(images=views[0].images), "end": SimpleNamespace(images=views[1].images)}
+    labels = {"start": views[0].labels, "end": views[1].labels}
+    joint = Joint("joint_0", "prismatic", "base", "part_1", np.zeros(3), np.array([1.0, 0, 0]), 0.0, 0.08,
+                  limit=(0.0, 0.08))
+    meshes, notes = {1: seen}, []
+    _continue_slides(meshes, data, labels, bp, bn, np.zeros(len(bp), int), {1: _translation(-0.08)}, VOXEL,
+                     ["base", "part_1"], [joint], notes)
+    assert abs(joint.limit[0] - (-0.05)) < 1.5 * VOXEL and joint.limit[1] == 0.08
+    assert len(meshes[1].faces) > len(seen.faces)  # its walls were continued
+    assert "range now ends" in notes[0]
+
+
 def test_a_drawers_own_back_is_a_panel_not_stray_pieces():
     from iaao_twin.slide_walls import _own_back
 
