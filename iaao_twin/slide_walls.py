@@ -257,7 +257,10 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     bi, bj = np.nonzero(back)
     bcentres = (lo + (np.stack([bi, bj], 1) + 0.5) * voxel) @ np.stack([e1, e2])
     Pb = bcentres + (s_back - 0.5 * voxel) * out
-    ok_back = unseen(Pb) & ~base_panel(Pb, at)
+    # the body's panels are looked for where the columns ended, as the columns' own test did: with the part
+    # fully closed its back rests against the body's back, within the stop radius of the back's layer (the
+    # built-in storage's middle drawer at 32 x 256 px lost all 7,607 cells of its back, CD-m 2.91 -> 0.35)
+    ok_back = unseen(Pb) & ~base_panel(Pb + 0.5 * voxel * out, at)
     # layer m spans s in [s_top - (m + 1) voxel, s_top - m voxel]
     s_top = float(s_end.max())
     layer = lambda x: np.floor((s_top - x) / voxel + 1e-6).astype(int)  # noqa: E731

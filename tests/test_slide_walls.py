@@ -290,6 +290,11 @@ def test_a_drawer_never_seen_closed_stops_where_the_body_holds_it_closed(tmp_pat
     assert sw_flipped is not None and abs(sw_flipped.closed_offset - 0.05) < 1.5 * VOXEL
     # the drawer's back at the start is at x -0.13: its walls end there (-0.128 measured)
     assert abs(sw.mesh.vertices[:, 0].min() - (-0.13)) < 2 * VOXEL
+    # and are closed there, though fully closed the back rests 1 cm (a voxel) from the body's back panel:
+    # all of the back's samples within 2 voxels of the walls (0.69 when the body's panels were looked for
+    # half a voxel behind where the columns ended)
+    back, _ = _samples([box_between((-0.13, -0.18, 0.04), (-0.12, 0.18, 0.26))], 5000)
+    assert np.mean(cKDTree(sw.mesh.sample(40000)).query(back)[0] < 2 * VOXEL) > 0.9
     # without the rim's measure they run on to the body's back panel
     as_seen = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL,
                           config=SlideWallsConfig(min_rim_points=10**9))
