@@ -52,7 +52,9 @@ rests on the body's rim, so the columns are marched again with the part closed t
 front panel's rear face to the body's rim (base points facing out of the body, within the part's outline,
 behind that face; `_closing_travel`). Over 45 slides of the benches' default captures that estimate was
 within 1 cm of the true travel on 28 (the storage's middle drawer 0.045 for 0.05, 12085's racks 0.097 for
-0.105); 12085's noisy rack's walls end 3.9 voxels past its back instead of 19.7.
+0.105); 12085's noisy rack's walls end 3.9 voxels past its back instead of 19.7. On the pipeline's own
+inputs (42 slides of 30 captures) 39 are within 1 cm since the front's face and the rim seen by both states
+(`_closing_travel`). The joint's range then reaches that place too (reconstruct).
 """
 
 from __future__ import annotations
@@ -465,16 +467,16 @@ def _closing_travel(s_closed: np.ndarray, along: np.ndarray, uv: np.ndarray, B: 
     The part's surface samples: s_closed (n,) their positions along `out` with the part most closed, along
     (n,) their normals . out, uv (n, 2) their places across the slide (perpendicular_basis(out)). A closed
     front rests on the body's rim: from the front panel's rear face to the rim. The front panel's face is
-    the densest voxel slab of the samples facing out (along > min_cos) in the part's front half: a handle
-    stands in front of it, and its rear face, not the panel's, lay in the front quarter of a part whose
-    hidden walls were not yet continued (the built-in storage's middle drawer at 32 x 256 px: 0.070 for
-    0.05). The rear face is the median position of the samples facing back into the body (along <
-    -min_cos) within a quarter of the part's length behind that face (the slab's median). The rim: the base points B (m, 3),
-    normals Bn, that face out of the body within the part's outline and lie behind the rear face (up to 2
-    voxels in front of it), their 0.98 quantile taken per state (state (m,): where each was seen) and the
-    least of those kept, since the body's rim is where both states saw it (the same drawer: 93 base points
-    of the end state only, at the outline's sides 0.5-2 cm in front of the rim). 0 when the front, its rear
-    face or every state's rim has fewer than min_points points.
+    the densest voxel slab of the samples facing out (along > min_cos) in the part's front half (its
+    median): a handle stands in front of it, and its rear face, not the panel's, lay in the front quarter
+    of a part whose hidden walls were not yet continued (the built-in storage's middle drawer at 32 x 256
+    px: 0.070 for 0.05). The rear face is the median position of the samples facing back into the body
+    (along < -min_cos) within a quarter of the part's length behind that face. The rim: the base points B
+    (m, 3), normals Bn, that face out of the body within the part's outline and lie behind the rear face
+    (up to 2 voxels in front of it), their 0.98 quantile taken per state (state (m,): where each was seen)
+    and the least of those kept, since the body's rim is where both states saw it (the same drawer: 93
+    base points of the end state only, at the outline's sides 0.5-2 cm in front of the rim). 0 when the
+    front, its rear face or every state's rim has fewer than min_points points.
     """
     length = s_closed.max() - s_closed.min()
     front = (along > min_cos) & (s_closed > s_closed.max() - 0.5 * length)
