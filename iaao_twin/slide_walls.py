@@ -54,9 +54,7 @@ behind that face; `_closing_travel`). Over 45 slides of the benches' default cap
 within 1 cm of the true travel on 28 (the storage's middle drawer 0.045 for 0.05, 12085's racks 0.097 for
 0.105); 12085's noisy rack's walls end 3.9 voxels past its back instead of 19.7. On the pipeline's own
 inputs (42 slides of 30 captures) 39 are within 1 cm since the front's face and the rim seen by both states
-(`_closing_travel`). The joint's range then reaches that place too (reconstruct). A part with its own back
-keeps its walls, and is measured the same way for its range, closing until its front meets the rim or its
-back one of the body's panels across the slide.
+(`_closing_travel`). The joint's range then reaches that place too (reconstruct).
 """
 
 from __future__ import annotations
