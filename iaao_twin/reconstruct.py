@@ -1078,10 +1078,10 @@ def _continue_slides(meshes, data, pixel_labels, base_pts, base_nrm, base_state,
         if sw.travel:  # the body holds it closed further than seen: its joint's range reaches that place
             closed = j.value_start + sw.closed_offset
             j.limit = (min(*j.limit, closed), max(*j.limit, closed))
-            closing = (f"; it closes {sw.travel:.3g} units further than seen, its front on the body's rim, where "
-                       f"its joint's range now ends")
+            closing = (f", stopped with it closed {sw.travel:.3g} units further than seen, where its joint's "
+                       f"range now ends")
         notes.append(f"{j.child}: its walls continued {sw.length:.3g} units into the body along its slide "
-                     f"({sw.n_columns} columns no camera saw{floor}; see slide_walls){closing}")
+                     f"({sw.n_columns} columns no camera saw{floor}{closing}; see slide_walls)")
 
 
 def _line_cavities(meshes, data, lab_s, lab_e, T_se, base_pts, base_rgb, base_views, voxel, names, joints,

@@ -88,7 +88,6 @@ class SlideWallsConfig:
     static_radius_voxels: float = 2.0  # a base point with one of another state's this close was seen static
     min_back_share: float = 0.1  # the part's own back: a panel holding this share of its surface across the slide
     min_rim_points: int = 20  # the closing travel: points the front's rear face and the body's rim each need
-    max_back_hits: float = 0.05  # closing, the part's own back stops where more of it meets a body's panel
 
 
 @dataclass
@@ -106,8 +105,8 @@ class SlideWalls:
     length: float  # the median column's length behind its seen end (metres)
     n_columns: int  # cross-section cells of the walls continued
     n_floor: int = 0  # cells of the floor under them (a horizontal slide with `up` given)
-    travel: float = 0.0  # how much further than seen the part closes, its front on the body's rim (0: unknown)
-    closed_offset: float = 0.0  # the part's displacement along `direction` from the start, fully closed
+    travel: float = 0.0  # how much further than seen the part could close, where its columns were stopped
+    closed_offset: float = 0.0  # the part's displacement along `direction` from the start at that place
 
 
 def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray, base_normals: np.ndarray,
@@ -223,26 +222,16 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     # back, seen from above), else at the median of the reaching columns' ends
     s_own = _own_back(s[across], float(np.median(s_end[reach])) - cfg.min_length_voxels * voxel, voxel,
                       cfg.min_back_share)
-    state = np.zeros(len(B), int) if base_state is None else np.asarray(base_state)
-    travel = _closing_travel(s + closed, facing_out, uv, B, Bn, state, out, voxel, cfg.stop_cos,
-                             cfg.min_rim_points)
-    if travel <= voxel:
-        travel = 0.0
-    elif s_own is None:
+    if s_own is None:
         # nothing seen ends the part: its columns stop at the body's panels with the part fully closed,
         # its front on the body's rim, not where it was seen most closed (see the module docstring)
-        length2, reach2, holds2 = columns(closed - travel)
-        if holds2:
-            length, reach, at = length2, reach2, closed - travel
-        else:
-            travel = 0.0
-    else:
-        # its own back ends the walls; closing, that back must not pass one of the body's panels
-        own_back = X[across & (s >= s_own) & (s <= s_own + 3 * voxel)]
-        for k in range(1, int(travel / voxel) + 1):
-            if len(own_back) and np.mean(base_panel(own_back, closed - k * voxel)) > cfg.max_back_hits:
-                travel = (k - 1) * voxel if k > 2 else 0.0
-                break
+        state = np.zeros(len(B), int) if base_state is None else np.asarray(base_state)
+        travel = _closing_travel(s + closed, facing_out, uv, B, Bn, state, out, voxel, cfg.stop_cos,
+                                 cfg.min_rim_points)
+        if travel > voxel:
+            length2, reach2, holds2 = columns(closed - travel)
+            if holds2:
+                length, reach, at = length2, reach2, closed - travel
     s_back = float(np.median(s_end[reach] - length[reach] * voxel))
     if s_own is not None:
         s_back = max(s_back, s_own)
@@ -300,8 +289,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
         walls.visual.vertex_colors = colors[nn]
     return SlideWalls(mesh=walls, length=float(np.median(wall_steps[wall_steps > 0]) * voxel)
                       if wall_steps.any() else 0.0, n_columns=int(np.count_nonzero(wall_steps)),
-                      n_floor=int(np.count_nonzero(f_steps)), travel=travel,
-                      closed_offset=float((closed - travel) * (d @ out)))
+                      n_floor=int(np.count_nonzero(f_steps)), travel=closed - at,
+                      closed_offset=float(at * (d @ out)))
 
 
 def _seen_static(B: np.ndarray, state: np.ndarray, radius: float) -> np.ndarray:

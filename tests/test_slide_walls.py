@@ -232,21 +232,6 @@ def test_the_closing_travel_runs_from_the_fronts_rear_face_to_the_bodys_rim():
                            20) == 0.0
 
 
-def test_a_drawer_with_its_own_back_closes_until_its_front_or_its_back_meets_the_body(tmp_path):
-    # the drawer of the first test (its back seen from above) seen 5 and 13 cm open: its walls end at its
-    # own back, and it closes 5 cm further, its front on the rim
-    body, drawer = _cabinet()
-    seen, bp, bn, views = _drawer_open_8cm(tmp_path / "a", body, drawer, at_start=0.05)
-    sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL)
-    assert sw is not None and abs(sw.travel - 0.05) < 1.5 * VOXEL
-    assert sw.mesh.vertices[:, 0].min() > -0.05 - 2 * VOXEL  # its own back, 5 cm open at the start
-    # a partition 2 cm behind its back: closing, the back meets it before the front meets the rim
-    wall = box_between((-0.08, -0.19, 0.02), (-0.07, 0.19, 0.27))
-    seen, bp, bn, views = _drawer_open_8cm(tmp_path / "b", body + [wall], drawer, at_start=0.05)
-    sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL)
-    assert sw is not None and sw.travel < 0.02
-
-
 def test_a_slides_joint_range_reaches_where_the_body_holds_it_closed(tmp_path):
     # reconstruct's step after the part meshes: the same covered drawer seen 5 and 13 cm open; its joint
     # (value 0 at the start, 0.08 at the end) gets a range from about -0.05, where it is fully closed
