@@ -66,6 +66,14 @@ def _cabinet():
     return body, drawer
 
 
+def _covered_drawer():
+    """A covered drawer as deep as _cabinet()'s body, closed: front, sides, bottom, back (x = -0.18), lid."""
+    panels = [((0.2, -0.2, 0.01), (0.22, 0.2, 0.28)), ((-0.18, -0.18, 0.04), (0.2, -0.17, 0.26)),
+              ((-0.18, 0.17, 0.04), (0.2, 0.18, 0.26)), ((-0.18, -0.18, 0.04), (0.2, 0.18, 0.05)),
+              ((-0.18, -0.18, 0.04), (-0.17, 0.18, 0.26)), ((-0.18, -0.18, 0.25), (0.2, 0.18, 0.26))]
+    return [box_between(lo, hi) for lo, hi in panels]
+
+
 def _drawer_open_8cm(tmp_path, body, drawer, at_start=0.0):
     """The drawer open `at_start` along +x at the start (part_mesh's start world has it there) and 8 cm
     further at the end: (its TSDF mesh over both states, body samples (n, 3) and their normals (n, 3), the
@@ -241,10 +249,7 @@ def test_a_slides_joint_range_reaches_where_the_body_holds_it_closed(tmp_path):
     from iaao_twin.reconstruct import _continue_slides
 
     body, _ = _cabinet()
-    panels = [((0.2, -0.2, 0.01), (0.22, 0.2, 0.28)), ((-0.18, -0.18, 0.04), (0.2, -0.17, 0.26)),
-              ((-0.18, 0.17, 0.04), (0.2, 0.18, 0.26)), ((-0.18, -0.18, 0.04), (0.2, 0.18, 0.05)),
-              ((-0.18, -0.18, 0.04), (-0.17, 0.18, 0.26)), ((-0.18, -0.18, 0.25), (0.2, 0.18, 0.26))]
-    drawer = [box_between(lo, hi) for lo, hi in panels]
+    drawer = _covered_drawer()
     seen, bp, bn, views = _drawer_open_8cm(tmp_path, body, drawer, at_start=0.05)
     data = {"start": SimpleNamespace(images=views[0].images), "end": SimpleNamespace(images=views[1].images)}
     labels = {"start": views[0].labels, "end": views[1].labels}
@@ -275,10 +280,7 @@ def test_a_drawer_never_seen_closed_stops_where_the_body_holds_it_closed(tmp_pat
     # drawer where it was seen most closed, 5 cm too far; its front rests on the body's rim at x = 0.2
     # closed, so its columns stop with the drawer closed those 5 cm further, at its back
     body, _ = _cabinet()
-    panels = [((0.2, -0.2, 0.01), (0.22, 0.2, 0.28)), ((-0.18, -0.18, 0.04), (0.2, -0.17, 0.26)),
-              ((-0.18, 0.17, 0.04), (0.2, 0.18, 0.26)), ((-0.18, -0.18, 0.04), (0.2, 0.18, 0.05)),
-              ((-0.18, -0.18, 0.04), (-0.17, 0.18, 0.26)), ((-0.18, -0.18, 0.25), (0.2, 0.18, 0.26))]
-    drawer = [box_between(lo, hi) for lo, hi in panels]  # front, sides, bottom, back, lid
+    drawer = _covered_drawer()
     seen, bp, bn, views = _drawer_open_8cm(tmp_path, body, drawer, at_start=0.05)
     sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL)
     assert sw is not None
