@@ -25,7 +25,7 @@ from scipy.spatial import cKDTree
 from . import gaussians as gs
 from . import (axis_snap, global_align, ground_cap, hinge_flip, hinge_search, hinge_valley, joint_fit,
                kinematic_tree, moving_parts, neighbours, part_labels, part_mesh, part_motion, slide_cavity,
-               slide_walls, small_parts, summary_plot)
+               slide_walls, small_parts, summary_plot, view_check)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -137,10 +137,14 @@ class StateData:
     pixel_to_gauss: np.ndarray  # (n_samples,) Gaussian index of each pixel sample
 
 
-def _stage_gaussians(cap: Capture, cfg: ReconstructConfig) -> tuple[dict[str, StateData], float]:
+def _stage_gaussians(cap: Capture, cfg: ReconstructConfig, notes: list[str]) -> tuple[dict[str, StateData], float]:
     raw = {}
     for name, st in cap.states.items():
         raw[name] = gs.backproject_state(st, progress=_progress(cfg, f"{name} views"))
+        im = raw[name][1]
+        # before anything builds on them: cameras or depth in the wrong convention stop here, named
+        note = view_check.check_views(im.depth_m, im.mask, im.K_cv, im.T_world_cam_gl, name)[1]
+        notes += [note] if note else []
     voxel = cfg.voxel if cfg.voxel > 0 else gs.auto_voxel(raw["start"][0], cfg.points_per_state)
     # the two states fuse in two threads: sorting and bincount release the GIL (7138's two: 9.0 -> 4.6 s)
     with ThreadPoolExecutor(max_workers=2) as pool:
@@ -195,7 +199,7 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         # the images are read and checked once, by the gaussians stage (validate_images read them all too)
         cap = load_capture(Path(cfg.capture), check_images=False)
     with timer("gaussians"):
-        data, voxel = _stage_gaussians(cap, cfg)
+        data, voxel = _stage_gaussians(cap, cfg, notes)
     for name, d in data.items():
         noise = d.images.noise_px
         smoothed = noise >= gs.DepthFilterConfig().min_noise_footprints

@@ -82,6 +82,10 @@ def _edit_transforms(cap: Path, state: str, fn) -> None:
     ("non_rigid", "not a rigid"),
     ("size_mismatch", "transforms.json says"),
     ("unreadable", "cannot be read"),
+    # the usual convention mistakes load and back-project fine; the views' disagreement names them
+    ("opencv_poses", "read as OpenCV camera-to-world matrices"),
+    ("world_to_camera", "read as OpenGL world-to-camera matrices"),
+    ("depth_in_metres", "divide depth_unit_scale_factor by 1000"),
 ])
 def test_bad_inputs_give_one_error_line_and_write_nothing(cabinet, tmp_path, capsys, case, message):
     cap = _copy(cabinet, tmp_path)
@@ -98,6 +102,15 @@ def test_bad_inputs_give_one_error_line_and_write_nothing(cabinet, tmp_path, cap
         Image.fromarray(np.zeros((50, 60, 3), np.uint8)).save(cap / "end" / "rgb" / "0003.png")
     elif case == "unreadable":
         (cap / "start" / "depth" / "0002.png").write_bytes(b"not a png")
+    elif case == "opencv_poses":
+        flip = np.diag([1.0, -1.0, -1.0, 1.0])
+        _edit_transforms(cap, "end", lambda tf: [f.update(transform_matrix=(np.array(f["transform_matrix"]) @ flip)
+                                                          .tolist()) for f in tf["frames"]])
+    elif case == "world_to_camera":
+        _edit_transforms(cap, "start", lambda tf: [f.update(transform_matrix=np.linalg.inv(f["transform_matrix"])
+                                                            .tolist()) for f in tf["frames"]])
+    elif case == "depth_in_metres":
+        _edit_transforms(cap, "start", lambda tf: tf.update(depth_unit_scale_factor=1.0))
     out = tmp_path / "twin"
     rc = main(["reconstruct", str(cap), "-o", str(out), "--no-progress"])
     err = capsys.readouterr().err.strip().splitlines()

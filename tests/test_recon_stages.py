@@ -279,7 +279,7 @@ def test_global_alignment_of_a_bottom_hinged_door_lying_open(tmp_path):
     cap = tmp_path / "oven"
     assert main(["capture", "oven", "-o", str(cap), "--views", "16", "--resolution", "128"]) == 0
     cfg = ReconstructConfig(capture=cap, out=tmp_path / "twin", progress=False)
-    data, voxel = _stage_gaussians(load_capture(cap), cfg)
+    data, voxel = _stage_gaussians(load_capture(cap), cfg, [])
     S, E = data["start"].g, data["end"].g
     r = global_align.align_states(S.points, S.normals, E.points, E.normals, voxel)
     assert part_motion.rotation_angle_deg(r.T_start_from_end) < 0.5
