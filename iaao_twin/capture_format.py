@@ -60,6 +60,9 @@ class CaptureState:
         if raw.ndim != 2:
             raise UserError(f"depth image {self.frames[i].depth_path} is not single-channel; "
                             "write depth as a 16-bit grey PNG in millimetres")
+        if raw.dtype == np.uint8 or raw.dtype == bool:  # 8 bits hold 0-255 mm: no object fits in them
+            raise UserError(f"depth image {self.frames[i].depth_path} is {8 if raw.dtype == np.uint8 else 1}-bit; "
+                            "write depth as a 16-bit grey PNG in millimetres")
         d = raw.astype(np.float32) * np.float32(self.depth_scale)
         d[~np.isfinite(d)] = 0
         return d

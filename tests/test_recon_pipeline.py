@@ -82,6 +82,7 @@ def _edit_transforms(cap: Path, state: str, fn) -> None:
     ("non_rigid", "not a rigid"),
     ("size_mismatch", "transforms.json says"),
     ("unreadable", "cannot be read"),
+    ("depth_8bit", "is 8-bit"),
     # the usual convention mistakes load and back-project fine; the views' disagreement names them
     ("opencv_poses", "read as OpenCV camera-to-world matrices"),
     ("world_to_camera", "read as OpenGL world-to-camera matrices"),
@@ -102,6 +103,9 @@ def test_bad_inputs_give_one_error_line_and_write_nothing(cabinet, tmp_path, cap
         Image.fromarray(np.zeros((50, 60, 3), np.uint8)).save(cap / "end" / "rgb" / "0003.png")
     elif case == "unreadable":
         (cap / "start" / "depth" / "0002.png").write_bytes(b"not a png")
+    elif case == "depth_8bit":
+        f = cap / "end" / "depth" / "0005.png"
+        Image.fromarray((np.array(Image.open(f)) // 20).clip(0, 255).astype(np.uint8)).save(f)
     elif case == "opencv_poses":
         flip = np.diag([1.0, -1.0, -1.0, 1.0])
         _edit_transforms(cap, "end", lambda tf: [f.update(transform_matrix=(np.array(f["transform_matrix"]) @ flip)
