@@ -45,7 +45,8 @@ class ReconstructConfig:
         "help": "target number of Gaussians per state when --voxel is automatic"})
     gravity: bool = field(default=True, metadata={
         "help": "world z is up and the object stands on the ground: the base is the part carrying the "
-                "support (use --no-gravity for captures in an arbitrary frame)"})
+                "support (a capture whose cameras stand below the object is refused, naming the turn that "
+                "makes its up z; --no-gravity for an object not on the ground)"})
     min_part_fraction: float = field(default=0.004, metadata={
         "help": "smallest moving part, as a fraction of the object's points"})
     max_parts: int = field(default=12, metadata={"help": "most moving parts to look for"})
@@ -207,6 +208,9 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             notes.append(f"{name}: depth noise {np.nanmedian(noise):.2f} pixel footprints (median over views); "
                          f"{int(smoothed.sum())} of {len(noise)} views smoothed before fusion")
     S, E = data["start"].g, data["end"].g
+    if cfg.gravity:
+        for name, d in data.items():
+            view_check.check_up(d.g.points, d.images.T_world_cam_gl, name)
     with timer("global_align"):
         al, cfg = _align(S, E, voxel, cfg, notes)
     tau, margin = 2.0 * voxel, 3.0 * voxel

@@ -6,6 +6,11 @@ stage after that works on a cloud that is no object. So each state's views are t
 before anything else: points back-projected from a view, projected into the views whose cameras stand
 nearest, should land on what those views measured (`agreement`). When too few do, the usual mistakes are
 undone one at a time, and a reading under which the views agree is named in the error, with its fix.
+
+With gravity (reconstruct's default) the world must also be z up with the object on the ground: a capture
+in a y-up world (most SfM and many renderers) lines up as well, but the ground, the base's closed bottom
+and the drawers' floors would be put on one of its sides. No camera stands below the object's lowest points
+when z is up and the object stands on the ground (`check_up`).
 """
 
 from __future__ import annotations
@@ -103,3 +108,34 @@ def check_views(depth_m: np.ndarray, mask: np.ndarray | None, K_cv: np.ndarray, 
                         "(DESIGN.md: OpenGL camera-to-world, depth in millimetres with factor 0.001)")
     return given, (f"state {state_name}: only {given:.0%} of sampled points are seen again by the nearest "
                    "views; check the camera poses and depth units (no other usual reading does better)")
+
+
+
+# the world axes that may look up instead of +z, each with the turn (3, 3) that takes it onto +z
+_UPS = (("+y", [[1, 0, 0], [0, 0, -1], [0, 1, 0]]), ("-y", [[1, 0, 0], [0, 0, 1], [0, -1, 0]]),
+        ("+x", [[0, 0, -1], [0, 1, 0], [1, 0, 0]]), ("-x", [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]),
+        ("-z", [[1, 0, 0], [0, -1, 0], [0, 0, -1]]))
+
+
+def cameras_below(points: np.ndarray, T_world_cam_gl: np.ndarray, up=(0.0, 0.0, 1.0)) -> float:
+    """Share of the cameras (T_world_cam_gl (V, 4, 4)) lower along `up` than the 0.5th percentile of the
+    (n, 3) points' heights."""
+    u = np.asarray(up, float)
+    return float(np.mean(T_world_cam_gl[:, :3, 3] @ u < np.percentile(points @ u, 0.5)))
+
+
+def check_up(points: np.ndarray, T_world_cam_gl: np.ndarray, state_name: str, max_below: float = 0.2) -> float:
+    """cameras_below for world z; raises UserError above max_below, naming the world axis along which no
+    more cameras stand below the object, and the turn that makes it z. Measured on the 178 states of the
+    cached bench and test captures: 0 as they are, 0.33-0.50 turned to a y-up world, 0.81-1.00 upside down."""
+    below = cameras_below(points, T_world_cam_gl)
+    if below <= max_below:
+        return below
+    fits = [(cameras_below(points, T_world_cam_gl, np.asarray(R[2], float)), name, R) for name, R in _UPS]
+    least, name, R = min(fits, key=lambda f: f[0])
+    fix = (f"world {name} looks up ({least:.0%} of the cameras below along it): multiply every transform_matrix "
+           f"of both states on the left by the turn {R} (as a 4x4 with translation 0) so that z is up"
+           if least <= max_below else "turn the poses so that z is up")
+    raise UserError(f"state {state_name}: {below:.0%} of the cameras stand below the object's lowest points, "
+                    f"so world z is not up or the object is not on the ground (DESIGN.md: world z up); {fix}, "
+                    "or pass --no-gravity for an object that does not stand on the ground")

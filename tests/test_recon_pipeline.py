@@ -75,6 +75,15 @@ def _edit_transforms(cap: Path, state: str, fn) -> None:
     p.write_text(json.dumps(tf))
 
 
+def _turn_world_to_y_up(cap: Path) -> None:
+    """Every camera of both states turned a quarter about world x: the capture as a y-up world holds it."""
+    R = np.eye(4)
+    R[1:3, 1:3] = [[0.0, -1.0], [1.0, 0.0]]
+    for state in ("start", "end"):
+        _edit_transforms(cap, state, lambda tf: [f.update(transform_matrix=(R @ np.array(f["transform_matrix"]))
+                                                          .tolist()) for f in tf["frames"]])
+
+
 @pytest.mark.parametrize("case, message", [
     ("missing_state", "state folder"),
     ("few_views", "at least 3"),
@@ -87,6 +96,7 @@ def _edit_transforms(cap: Path, state: str, fn) -> None:
     ("opencv_poses", "read as OpenCV camera-to-world matrices"),
     ("world_to_camera", "read as OpenGL world-to-camera matrices"),
     ("depth_in_metres", "divide depth_unit_scale_factor by 1000"),
+    ("y_up", "world -y looks up"),
 ])
 def test_bad_inputs_give_one_error_line_and_write_nothing(cabinet, tmp_path, capsys, case, message):
     cap = _copy(cabinet, tmp_path)
@@ -113,6 +123,8 @@ def test_bad_inputs_give_one_error_line_and_write_nothing(cabinet, tmp_path, cap
     elif case == "world_to_camera":
         _edit_transforms(cap, "start", lambda tf: [f.update(transform_matrix=np.linalg.inv(f["transform_matrix"])
                                                             .tolist()) for f in tf["frames"]])
+    elif case == "y_up":
+        _turn_world_to_y_up(cap)
     elif case == "depth_in_metres":
         _edit_transforms(cap, "start", lambda tf: tf.update(depth_unit_scale_factor=1.0))
     out = tmp_path / "twin"

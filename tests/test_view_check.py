@@ -7,7 +7,7 @@ import pytest
 
 from iaao_twin import gaussians as gs
 from iaao_twin import view_check
-from iaao_twin.cameras import GL_TO_CV
+from iaao_twin.cameras import GL_TO_CV, backproject
 from iaao_twin.capture_format import load_capture
 from iaao_twin.errors import UserError
 from test_recon_synthetic import make_capture
@@ -48,3 +48,16 @@ def test_views_that_agree_under_no_reading_get_a_note(views):
     shuffled = T[rng.permutation(len(T))]  # every depth image with another view's camera
     share, note = view_check.check_views(D, M, K, shuffled, "start")
     assert share < 0.5 and "check the camera poses" in note
+
+
+def test_cameras_below_the_object_mean_world_z_is_not_up(views):
+    D, M, K, T = views
+    P = np.concatenate([backproject(D[i], K, T[i], M[i])[0] for i in range(len(D))])
+    assert view_check.check_up(P, T, "start") == 0.0
+    turn = np.eye(4)
+    turn[1:3, 1:3] = [[0.0, -1.0], [1.0, 0.0]]  # a quarter about x: the capture in a y-up world
+    with pytest.raises(UserError, match="world z is not up") as e:
+        view_check.check_up(P @ turn[:3, :3].T, turn @ T, "start")
+    # the turn the error names takes the capture back to z up
+    R = next(np.array(R, float) for name, R in view_check._UPS if f"world {name} looks up" in str(e.value))
+    assert np.allclose(R @ turn[:3, :3], np.eye(3))
