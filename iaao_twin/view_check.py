@@ -34,19 +34,22 @@ class ViewCheckConfig:
     gain: float = 2.0  # a reading is named when its agreement is this many times the given one's
 
 
-# the readings tried, as (name, fix, pose map (V, 4, 4) -> (V, 4, 4), depth factor)
+# the readings tried, as (name, fix, pose map (V, 4, 4) -> (V, 4, 4), depth factor, intrinsics factor)
 _READINGS = (
     ("when read as OpenCV camera-to-world matrices",
      "multiply every transform_matrix on the right by diag(1, -1, -1, 1) to get OpenGL camera-to-world",
-     lambda T: T @ GL_TO_CV, 1.0),
-    ("when read as OpenGL world-to-camera matrices", "invert every transform_matrix", lambda T: np.linalg.inv(T), 1.0),
+     lambda T: T @ GL_TO_CV, 1.0, 1.0),
+    ("when read as OpenGL world-to-camera matrices", "invert every transform_matrix",
+     lambda T: np.linalg.inv(T), 1.0, 1.0),
     ("when read as OpenCV world-to-camera matrices",
      "invert every transform_matrix, then multiply it on the right by diag(1, -1, -1, 1)",
-     lambda T: np.linalg.inv(T) @ GL_TO_CV, 1.0),
-    ("with the depth 1000 times smaller", "divide depth_unit_scale_factor by 1000", lambda T: T, 1e-3),
-    ("with the depth 1000 times larger", "multiply depth_unit_scale_factor by 1000", lambda T: T, 1e3),
+     lambda T: np.linalg.inv(T) @ GL_TO_CV, 1.0, 1.0),
+    ("with the depth 1000 times smaller", "divide depth_unit_scale_factor by 1000", lambda T: T, 1e-3, 1.0),
+    ("with the depth 1000 times larger", "multiply depth_unit_scale_factor by 1000", lambda T: T, 1e3, 1.0),
+    # images resized without their intrinsics
+    ("with intrinsics for images twice as large", "halve fl_x, fl_y, cx and cy", lambda T: T, 1.0, 0.5),
+    ("with intrinsics for images half as large", "double fl_x, fl_y, cx and cy", lambda T: T, 1.0, 2.0),
 )
-
 
 def agreement(depth_m: np.ndarray, mask: np.ndarray | None, K_cv: np.ndarray, T_world_cam_gl: np.ndarray,
               cfg: ViewCheckConfig = ViewCheckConfig()) -> float:
@@ -100,8 +103,8 @@ def check_views(depth_m: np.ndarray, mask: np.ndarray | None, K_cv: np.ndarray, 
     given = agreement(depth_m, mask, K_cv, T_world_cam_gl, cfg)
     if given >= cfg.min_agreement or len(depth_m) < 2:
         return given, None
-    best, name, fix = max((agreement(depth_m * factor, mask, K_cv, pose(T_world_cam_gl), cfg), name, fix)
-                          for name, fix, pose, factor in _READINGS)
+    best, name, fix = max((agreement(depth_m * factor, mask, np.diag([f, f, 1.0]) @ K_cv, pose(T_world_cam_gl), cfg),
+                           name, fix) for name, fix, pose, factor, f in _READINGS)
     if best >= cfg.min_agreement and best >= cfg.gain * given:
         raise UserError(f"state {state_name}: the views do not line up as given ({given:.0%} of sampled points "
                         f"seen again by the nearest views) but line up {name} ({best:.0%}); {fix} "

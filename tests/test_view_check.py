@@ -33,13 +33,18 @@ def test_a_capture_in_the_conventions_agrees_and_passes(views):
     (lambda D, T: (D, np.linalg.inv(T @ GL_TO_CV)), "OpenCV world-to-camera"),
     (lambda D, T: (D * 1000.0, T), "divide depth_unit_scale_factor by 1000"),
     (lambda D, T: (D / 1000.0, T), "multiply depth_unit_scale_factor by 1000"),
+    ("K x 2", "halve fl_x, fl_y, cx and cy"),  # the images were halved, their intrinsics kept
+    ("K / 2", "double fl_x, fl_y, cx and cy"),
 ])
 def test_a_convention_mistake_is_named_with_its_fix(views, mistake, named):
     D, M, K, T = views
-    D2, T2 = mistake(D, T)
-    assert view_check.agreement(D2, M, K, T2) < view_check.ViewCheckConfig().min_agreement
+    if isinstance(mistake, str):
+        D2, T2, K2 = D, T, np.diag([2.0, 2.0, 1.0] if mistake == "K x 2" else [0.5, 0.5, 1.0]) @ K
+    else:
+        (D2, T2), K2 = mistake(D, T), K
+    assert view_check.agreement(D2, M, K2, T2) < view_check.ViewCheckConfig().min_agreement
     with pytest.raises(UserError, match=named):
-        view_check.check_views(D2, M, K, T2, "start")
+        view_check.check_views(D2, M, K2, T2, "start")
 
 
 def test_views_that_agree_under_no_reading_get_a_note(views):
