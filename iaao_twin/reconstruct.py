@@ -374,10 +374,10 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             np.save(tmp / "labels_end.npy", lab_e.astype(np.int32))
             summary_plot.write_summary(tmp / "summary.png", S.points, lab_s, Q, lab_e, joints, G, part_names)
         twin.timings = dict(timer.timings)
-        twin.extra = {"voxel": voxel, "alignment": {"inlier_fraction": al.inlier_fraction,
-                                                    "support_fraction": al.support_fraction,
-                                                    "turns_offered": 1 + len(al.alternatives),
-                                                    "turns_worked_out": n_tried},
+        # the capture it came from: `evaluate TWIN` finds the ground truth there by default
+        twin.extra = {"capture": str(Path(cfg.capture).resolve()), "voxel": voxel,
+                      "alignment": {"inlier_fraction": al.inlier_fraction, "support_fraction": al.support_fraction,
+                                    "turns_offered": 1 + len(al.alternatives), "turns_worked_out": n_tried},
                       "tree": tree_parents}
         save_twin(twin, tmp)
     return ReconstructResult(twin, Path(cfg.out), lab_s, lab_e, timer.timings, notes)

@@ -50,6 +50,7 @@ def test_cabinet_door_and_drawer_recovered(cabinet, tmp_path):
     gm = np.array(json.loads((cabinet / "gt" / "gt.json").read_text())["global_motion"])
     assert np.abs(twin.global_motion - gm).max() < 5e-3
     assert set(twin.timings) >= {"gaussians", "global_align", "moving_parts", "joint_fit", "part_mesh"}
+    assert twin.extra["capture"] == str(cabinet.resolve())  # for evaluate's default ground truth
 
 
 def test_no_motion_is_one_rigid_body(tmp_path):

@@ -48,3 +48,7 @@ def test_sapien_cabinet_door_and_drawer(cabinet, tmp_path):
         else:
             assert abs(moved - abs(g.value_end - g.value_start)) < 0.005
     assert not any(j.extra.get("low_confidence") for j in joints)
+    # the twin names its capture, and evaluate finds the ground truth there without --gt
+    assert main(["evaluate", str(tmp_path / "twin")]) == 0
+    metrics = json.loads((tmp_path / "twin" / "metrics.json").read_text())
+    assert metrics["summary"]["n_matched"] == 2
