@@ -117,6 +117,13 @@ def load_state(state_dir: Path, name: str) -> CaptureState:
         frames_raw = tf["frames"]
     except (KeyError, TypeError, ValueError) as e:
         raise UserError(f"{tf_path} lacks a valid {e}; it needs w, h, fl_x, fl_y, cx, cy and frames") from e
+    if w < 1 or h < 1:
+        raise UserError(f"{tf_path}: w and h must be positive image sizes in pixels (got {w} x {h})")
+    if not all(np.isfinite(v) and v > 0 for v in (fl_x, fl_y)):
+        raise UserError(f"{tf_path}: fl_x and fl_y must be positive focal lengths in pixels (got {fl_x}, {fl_y})")
+    if not (np.isfinite(cx) and np.isfinite(cy) and 0 <= cx <= w and 0 <= cy <= h):
+        raise UserError(f"{tf_path}: the principal point cx, cy = {cx}, {cy} must lie in the {w} x {h} image "
+                        "(pixels from its top-left corner)")
     scale = float(tf.get("depth_unit_scale_factor", 0.001))
     if not (scale > 0 and np.isfinite(scale)):
         raise UserError(f"{tf_path}: depth_unit_scale_factor must be positive (0.001 for millimetres)")

@@ -93,6 +93,9 @@ def _turn_world_to_y_up(cap: Path) -> None:
     ("size_mismatch", "transforms.json says"),
     ("unreadable", "cannot be read"),
     ("depth_8bit", "is 8-bit"),
+    ("zero_focal", "positive focal lengths"),
+    ("negative_focal", "positive focal lengths"),
+    ("principal_point_off", "must lie in the"),
     # the usual convention mistakes load and back-project fine; the views' disagreement names them
     ("opencv_poses", "read as OpenCV camera-to-world matrices"),
     ("world_to_camera", "read as OpenGL world-to-camera matrices"),
@@ -114,6 +117,10 @@ def test_bad_inputs_give_one_error_line_and_write_nothing(cabinet, tmp_path, cap
         Image.fromarray(np.zeros((50, 60, 3), np.uint8)).save(cap / "end" / "rgb" / "0003.png")
     elif case == "unreadable":
         (cap / "start" / "depth" / "0002.png").write_bytes(b"not a png")
+    elif case in ("zero_focal", "negative_focal"):
+        _edit_transforms(cap, "start", lambda tf: tf.update(fl_x=0.0 if case == "zero_focal" else -tf["fl_x"]))
+    elif case == "principal_point_off":
+        _edit_transforms(cap, "end", lambda tf: tf.update(cy=float("nan")))
     elif case == "depth_8bit":
         f = cap / "end" / "depth" / "0005.png"
         Image.fromarray((np.array(Image.open(f)) // 20).clip(0, 255).astype(np.uint8)).save(f)
