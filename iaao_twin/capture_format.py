@@ -44,6 +44,9 @@ class CaptureState:
     cy: float
     depth_scale: float  # metres per depth-PNG unit (0.001 for millimetres)
     frames: list[Frame]
+    # OpenCV lens distortion (k1, k2, p1, p2, k3); images are undistorted as they are read when any is not 0
+    distortion: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)
+    _maps: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False, compare=False)
 
     @property
     def K_cv(self) -> np.ndarray:
@@ -51,8 +54,12 @@ class CaptureState:
         return intrinsics_matrix(self.fl_x, self.fl_y, self.cx, self.cy)
 
     def load_rgb(self, i: int) -> np.ndarray:
-        """(H, W, 3) uint8."""
-        return _read_image(self.frames[i].rgb_path, self, "RGB")[..., :3]
+        """(H, W, 3) uint8 (a grey image as three equal channels)."""
+        rgb = _read_image(self.frames[i].rgb_path, self, "RGB")
+        rgb = np.repeat(rgb[..., None], 3, axis=2) if rgb.ndim == 2 else rgb[..., :3]
+        if rgb.shape[2] < 3:  # grey + alpha
+            rgb = np.repeat(rgb[..., :1], 3, axis=2)
+        return self._undistort(np.ascontiguousarray(rgb), nearest=False)
 
     def load_depth_m(self, i: int) -> np.ndarray:
         """(H, W) float32 metres; 0 = no measurement."""
@@ -65,7 +72,7 @@ class CaptureState:
                             "write depth as a 16-bit grey PNG in millimetres")
         d = raw.astype(np.float32) * np.float32(self.depth_scale)
         d[~np.isfinite(d)] = 0
-        return d
+        return self._undistort(d, nearest=True)  # nearest: no depth mixed across an object's edge
 
     def load_mask(self, i: int) -> np.ndarray | None:
         """(H, W) bool object mask, or None when the capture has no masks."""
@@ -75,7 +82,22 @@ class CaptureState:
         m = _read_image(p, self, "mask")
         if m.ndim == 3:
             m = m[..., 0]
-        return m > 127
+        return self._undistort((m > 127).astype(np.uint8), nearest=True) > 0
+
+    def _undistort(self, img: np.ndarray, nearest: bool) -> np.ndarray:
+        """img (H, W[, C]) resampled to the pinhole camera of K_cv (the same K, no distortion); as it is
+        when the state has no distortion."""
+        if not any(self.distortion):
+            return img
+        import cv2
+
+        if self._maps is None:
+            K = self.K_cv.copy()
+            K[:2, 2] -= 0.5  # OpenCV's pixel centres are at integers, ours at +0.5
+            self._maps = cv2.initUndistortRectifyMap(K, np.asarray(self.distortion), None, K, (self.w, self.h),
+                                                     cv2.CV_32FC1)
+        return cv2.remap(img, *self._maps, cv2.INTER_NEAREST if nearest else cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
 
 
 @dataclass
@@ -124,6 +146,16 @@ def load_state(state_dir: Path, name: str) -> CaptureState:
     if not (np.isfinite(cx) and np.isfinite(cy) and 0 <= cx <= w and 0 <= cy <= h):
         raise UserError(f"{tf_path}: the principal point cx, cy = {cx}, {cy} must lie in the {w} x {h} image "
                         "(pixels from its top-left corner)")
+    model = str(tf.get("camera_model", "OPENCV"))
+    if model not in ("OPENCV", "PINHOLE", "SIMPLE_PINHOLE"):
+        raise UserError(f"{tf_path}: camera_model {model} is not supported; undistort the images to a pinhole "
+                        "camera, or give OPENCV with k1, k2, p1, p2 (and k3)")
+    try:
+        distortion = tuple(float(tf.get(k, 0.0)) for k in ("k1", "k2", "p1", "p2", "k3"))
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{tf_path}: the distortion coefficients k1, k2, p1, p2, k3 must be numbers ({e})") from e
+    if not all(np.isfinite(distortion)):
+        raise UserError(f"{tf_path}: the distortion coefficients k1, k2, p1, p2, k3 must be finite")
     scale = float(tf.get("depth_unit_scale_factor", 0.001))
     if not (scale > 0 and np.isfinite(scale)):
         raise UserError(f"{tf_path}: depth_unit_scale_factor must be positive (0.001 for millimetres)")
@@ -142,7 +174,7 @@ def load_state(state_dir: Path, name: str) -> CaptureState:
                             "matrix (orthonormal rotation, det +1, last row 0 0 0 1)")
         mask = fr.get("mask_path")
         frames.append(Frame(state_dir / rgb, state_dir / depth, None if mask is None else state_dir / mask, T))
-    return CaptureState(name, state_dir, w, h, fl_x, fl_y, cx, cy, scale, frames)
+    return CaptureState(name, state_dir, w, h, fl_x, fl_y, cx, cy, scale, frames, distortion)
 
 
 def validate_images(state: CaptureState) -> None:
