@@ -137,8 +137,12 @@ def load_state(state_dir: Path, name: str) -> CaptureState:
         w, h = int(tf["w"]), int(tf["h"])
         fl_x, fl_y, cx, cy = (float(tf[k]) for k in ("fl_x", "fl_y", "cx", "cy"))
         frames_raw = tf["frames"]
-    except (KeyError, TypeError, ValueError) as e:
-        raise UserError(f"{tf_path} lacks a valid {e}; it needs w, h, fl_x, fl_y, cx, cy and frames") from e
+    except KeyError as e:
+        raise UserError(f"{tf_path} lacks {e}; it needs w, h, fl_x, fl_y, cx, cy and frames") from e
+    except (TypeError, ValueError) as e:
+        raise UserError(f"{tf_path}: w, h, fl_x, fl_y, cx and cy must be numbers ({e})") from e
+    if not isinstance(frames_raw, list):
+        raise UserError(f"{tf_path}: frames must be a list of frame records")
     if w < 1 or h < 1:
         raise UserError(f"{tf_path}: w and h must be positive image sizes in pixels (got {w} x {h})")
     if not all(np.isfinite(v) and v > 0 for v in (fl_x, fl_y)):
@@ -156,7 +160,10 @@ def load_state(state_dir: Path, name: str) -> CaptureState:
         raise UserError(f"{tf_path}: the distortion coefficients k1, k2, p1, p2, k3 must be numbers ({e})") from e
     if not all(np.isfinite(distortion)):
         raise UserError(f"{tf_path}: the distortion coefficients k1, k2, p1, p2, k3 must be finite")
-    scale = float(tf.get("depth_unit_scale_factor", 0.001))
+    try:
+        scale = float(tf.get("depth_unit_scale_factor", 0.001))
+    except (TypeError, ValueError):
+        scale = float("nan")
     if not (scale > 0 and np.isfinite(scale)):
         raise UserError(f"{tf_path}: depth_unit_scale_factor must be positive (0.001 for millimetres)")
     if len(frames_raw) < MIN_VIEWS:
@@ -174,6 +181,10 @@ def load_state(state_dir: Path, name: str) -> CaptureState:
                             "matrix (orthonormal rotation, det +1, last row 0 0 0 1)")
         mask = fr.get("mask_path")
         frames.append(Frame(state_dir / rgb, state_dir / depth, None if mask is None else state_dir / mask, T))
+    distinct = len(np.unique(np.round([f.T_world_cam_gl[:3].ravel() for f in frames], 6), axis=0))
+    if distinct < MIN_VIEWS:
+        raise UserError(f"state {name}: its {len(frames)} frames have {distinct} distinct transform_matrix; views "
+                        f"from at least {MIN_VIEWS} camera poses are needed")
     return CaptureState(name, state_dir, w, h, fl_x, fl_y, cx, cy, scale, frames, distortion)
 
 

@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .cameras import backproject
-from .capture_format import CaptureState, empty_depth_error
+from .capture_format import MIN_VIEWS, CaptureState, empty_depth_error
 from .depth_filter import DepthFilterConfig, denoise
 from .errors import UserError
 
@@ -201,6 +201,9 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
     if not out["points"]:
         raise UserError(f"state {state.name}: no object pixel has valid depth in any view; "
                         "check the depth PNGs (millimetres, 0 = no measurement) and the masks")
+    if len(out["points"]) < MIN_VIEWS:
+        raise UserError(f"state {state.name}: only {len(out['points'])} of its {V} views have object pixels with "
+                        f"valid depth; at least {MIN_VIEWS} are needed (check the depth PNGs and the masks)")
     images = StateImages(depths, masks, rgbs, K, np.stack([f.T_world_cam_gl for f in state.frames]), noise)
     return PixelSamples(**{k: np.concatenate(v) for k, v in out.items()}), images
 

@@ -32,6 +32,7 @@ class ViewCheckConfig:
     footprints: float = 2.0  # ... plus this many pixel footprints
     min_agreement: float = 0.5  # below it, other readings of the cameras and depth are tried
     gain: float = 2.0  # a reading is named when its agreement is this many times the given one's
+    refuse_below: float = 0.2  # with no reading named, an agreement below this is refused, above it noted
 
 
 # the readings tried, as (name, fix, pose map (V, 4, 4) -> (V, 4, 4), depth factor, intrinsics factor)
@@ -98,7 +99,8 @@ def check_views(depth_m: np.ndarray, mask: np.ndarray | None, K_cv: np.ndarray, 
     """The state's view agreement, and a note when it is low but no other reading does better.
 
     Raises UserError naming the reading (and its fix) when the views agree under one of the usual
-    mistakes (_READINGS) at least `gain` times as well and above min_agreement. Arrays as in agreement.
+    mistakes (_READINGS) at least `gain` times as well and above min_agreement, and when no reading does and
+    the agreement is below refuse_below. Arrays as in agreement.
     """
     given = agreement(depth_m, mask, K_cv, T_world_cam_gl, cfg)
     if given >= cfg.min_agreement or len(depth_m) < 2:
@@ -109,8 +111,12 @@ def check_views(depth_m: np.ndarray, mask: np.ndarray | None, K_cv: np.ndarray, 
         raise UserError(f"state {state_name}: the views do not line up as given ({given:.0%} of sampled points "
                         f"seen again by the nearest views) but line up {name} ({best:.0%}); {fix} "
                         "(DESIGN.md: OpenGL camera-to-world, depth in millimetres with factor 0.001)")
-    return given, (f"state {state_name}: only {given:.0%} of sampled points are seen again by the nearest "
-                   "views; check the camera poses and depth units (no other usual reading does better)")
+    problem = (f"state {state_name}: only {given:.0%} of sampled points are seen again by the nearest views; "
+               "check the camera poses (OpenGL camera-to-world), intrinsics and depth units (no other usual reading "
+               "does better)")
+    if given < cfg.refuse_below:
+        raise UserError(problem)
+    return given, problem
 
 
 

@@ -93,6 +93,10 @@ def _turn_world_to_y_up(cap: Path) -> None:
     ("size_mismatch", "transforms.json says"),
     ("unreadable", "cannot be read"),
     ("depth_8bit", "is 8-bit"),
+    ("frames_not_a_list", "frames must be a list"),
+    ("depth_factor_not_a_number", "depth_unit_scale_factor must be positive"),
+    ("one_pose", "distinct transform_matrix"),
+    ("depth_in_two_views", "only 2 of its 24 views"),
     ("zero_focal", "positive focal lengths"),
     ("negative_focal", "positive focal lengths"),
     ("principal_point_off", "must lie in the"),
@@ -117,6 +121,16 @@ def test_bad_inputs_give_one_error_line_and_write_nothing(cabinet, tmp_path, cap
         Image.fromarray(np.zeros((50, 60, 3), np.uint8)).save(cap / "end" / "rgb" / "0003.png")
     elif case == "unreadable":
         (cap / "start" / "depth" / "0002.png").write_bytes(b"not a png")
+    elif case == "frames_not_a_list":
+        _edit_transforms(cap, "start", lambda tf: tf.update(frames=5))
+    elif case == "depth_factor_not_a_number":
+        _edit_transforms(cap, "end", lambda tf: tf.update(depth_unit_scale_factor="mm"))
+    elif case == "one_pose":
+        _edit_transforms(cap, "end", lambda tf: [f.update(transform_matrix=tf["frames"][0]["transform_matrix"])
+                                                 for f in tf["frames"]])
+    elif case == "depth_in_two_views":
+        for f in sorted((cap / "start" / "depth").iterdir())[2:]:
+            Image.fromarray(np.zeros((192, 192), np.uint16)).save(f)
     elif case in ("zero_focal", "negative_focal"):
         _edit_transforms(cap, "start", lambda tf: tf.update(fl_x=0.0 if case == "zero_focal" else -tf["fl_x"]))
     elif case == "principal_point_off":

@@ -52,7 +52,14 @@ def test_views_that_agree_under_no_reading_get_a_note(views):
     rng = np.random.default_rng(0)
     shuffled = T[rng.permutation(len(T))]  # every depth image with another view's camera
     share, note = view_check.check_views(D, M, K, shuffled, "start")
-    assert share < 0.5 and "check the camera poses" in note
+    assert view_check.ViewCheckConfig().refuse_below < share < 0.5 and "check the camera poses" in note
+
+
+def test_views_that_cannot_line_up_are_refused(views):
+    D, M, K, T = views
+    scrambled = D * np.random.default_rng(1).uniform(0.7, 1.3, D.shape).astype(np.float32)  # no surface
+    with pytest.raises(UserError, match="check the camera poses"):
+        view_check.check_views(scrambled, M, K, T, "start")
 
 
 def test_cameras_below_the_object_mean_world_z_is_not_up(views):
