@@ -409,8 +409,8 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     then the least travel (a box turned round with its flaps swapped explains the data as well as its
     flaps opening, 100129). Turns are worked out from the least travel of the points no part can take
     (outside the change pools; bounded from below, before change detection, by the points that have an
-    end point near them) up, and one is not worked out when that travel already exceeds the simplest
-    explanation's so far: the Occam prior decides there without a search (the cabinet's
+    end point near them) up, and with gravity one is not worked out when that travel already exceeds the
+    simplest explanation's so far: the Occam prior decides there without a search (the cabinet's
     180-degree turn at 64 x 512 px cost 77 s; its right explanation leaves 12 % of the points unexplained,
     interior seen in one state only, so the data term alone could not rule the turn out)."""
     S, E = data["start"].g, data["end"].g
@@ -427,13 +427,17 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     # the least-moving turns first: their explanations rule the others out soonest (179's chair: the
     # unturned base, then its 72-degree turn would have cost 100 s)
     for floor_lb, G, near in sorted(turns, key=lambda x: x[0]):
-        if lead <= floor_lb:
+        # without gravity every turn is worked out: turns about any axis, and a smaller one may be a tilted
+        # body taken apart into parts (the test cabinet misaligned 70 degrees: its body turned 90 degrees
+        # off, 5 parts, 0.125 of the moved points unexplained and 0.38 travel, ruled out the right turn
+        # unseen, which leaves 0.081 with its 2 parts at 0.49)
+        if cfg.gravity and lead <= floor_lb:
             continue
         Q, Qn, moved_s, moved_e, pools = _change(data, G, voxel, near_s=near)
         worked = False
         floors = [(_travel(G, S.points[~a], S.n), a, b, h) for a, b, h in pools]
         for floor, pool_s, pool_e, hidden in sorted(floors, key=lambda x: x[0]):
-            if lead <= floor:
+            if cfg.gravity and lead <= floor:
                 continue
             done.append(_explain(data, G, Q, Qn, moved_s, moved_e, pool_s, pool_e, hidden, voxel, min_points, cfg))
             lead = done[simplest(done, tie, S.points, voxel)].travel

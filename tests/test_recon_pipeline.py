@@ -156,6 +156,20 @@ def test_bad_inputs_give_one_error_line_and_write_nothing(cabinet, tmp_path, cap
     assert not out.exists() and not list(tmp_path.glob(".twin.tmp-*"))
 
 
+def test_a_y_up_capture_reconstructs_with_no_gravity(cabinet, tmp_path):
+    # the refusal's other fix: without gravity the cabinet turned to a y-up world, its body misaligned 70
+    # degrees between the states, gives its door and drawer with their axes turned along (every offered turn
+    # of the body worked out: a body turned 90 degrees off, taken apart into 5 parts, has less travel)
+    cap = _copy(cabinet, tmp_path)
+    _turn_world_to_y_up(cap)
+    res = reconstruct(ReconstructConfig(capture=cap, out=tmp_path / "twin", gravity=False, progress=False))
+    assert sorted(j.type for j in res.twin.joints) == ["prismatic", "revolute"]
+    R = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+    for g in (Joint.from_dict(j) for j in json.loads((cabinet / "gt" / "gt.json").read_text())["joints"]):
+        j = next(j for j in res.twin.joints if j.type == g.type)
+        assert _axis_err_deg(j.direction, R @ g.direction) < 1.0
+
+
 def test_refuses_non_empty_output_before_working(cabinet, tmp_path):
     out = tmp_path / "twin"
     out.mkdir()
