@@ -143,4 +143,4 @@ def to_joint(model: JointModel, name: str, parent: str, child: str, **kw) -> Joi
     """A Joint record: value_start 0, value_end the fitted value, limits covering both states."""
     return Joint(name=name, type=model.type, parent=parent, child=child, origin=model.origin,
                  direction=model.direction, value_start=0.0, value_end=float(model.value),
-                 limit=(0.0, float(model.value)), **kw)
+                 limit=(min(0.0, float(model.value)), max(0.0, float(model.value))), **kw)

@@ -36,7 +36,9 @@ class Joint:
         self.origin = np.asarray(self.origin, dtype=float).reshape(3)
         d = np.asarray(self.direction, dtype=float).reshape(3)
         n = np.linalg.norm(d)
-        if not np.isfinite(n) or n < 1e-9:
+        if not np.isfinite(n):
+            raise ValueError(f"joint {self.name}: axis direction is not finite")
+        if n < 1e-9:
             raise ValueError(f"joint {self.name}: axis direction is zero")
         self.direction = d / n
         if self.type not in ("revolute", "prismatic"):
@@ -75,6 +77,15 @@ class Joint:
         known = {"name", "id", "type", "parent", "child", "axis", "value_start", "value_end", "limit",
                  "label", "residual", "confidence"}
         lim = d.get("limit")
+        name = str(d.get("name", d.get("id")))
+        values = [float(d["value_start"]), float(d["value_end"]), *np.asarray(d["axis"]["origin"], float).ravel()]
+        if lim is not None:
+            lim = (float(lim[0]), float(lim[1]))
+            values += list(lim)
+            if lim[0] > lim[1]:
+                raise ValueError(f"joint {name}: limit {list(lim)} has its lower end above its upper end")
+        if not np.all(np.isfinite(values)):
+            raise ValueError(f"joint {name}: values, limit and axis origin must be finite numbers")
         return cls(
             name=str(d.get("name", d.get("id"))),
             type=d["type"],
@@ -84,7 +95,7 @@ class Joint:
             direction=d["axis"]["direction"],
             value_start=float(d["value_start"]),
             value_end=float(d["value_end"]),
-            limit=None if lim is None else (float(lim[0]), float(lim[1])),
+            limit=lim,
             label=d.get("label", ""),
             residual=d.get("residual"),
             confidence=d.get("confidence"),

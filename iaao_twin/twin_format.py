@@ -75,6 +75,9 @@ def load_twin(root: Path, check_meshes: bool = True) -> Twin:
     """Read and validate root/twin.json; raises UserError on the first problem."""
     root = Path(root)
     data = read_json(root / "twin.json", "twin file")
+    if not isinstance(data, dict) or not isinstance(data.get("parts"), list):
+        raise UserError(f"{root / 'twin.json'}: must be a JSON object with a list of parts (and joints); "
+                        "re-run reconstruct")
     try:
         parts = [Part(id=str(p["id"]), label=str(p.get("label", p["id"])), mesh=str(p["mesh"]),
                       is_base=bool(p.get("is_base", False)), n_points=int(p.get("n_points", 0)))

@@ -39,6 +39,11 @@ def _nothing_written(twin: Path) -> bool:
     ("flat_part", "zero volume"),
     ("few_triangles", "triangles"),
     ("two_parents", "child of two joints"),
+    # these exported (a NaN value into the MJCF, then verify's traceback) or gave odd messages before
+    ("nan_value", "must be finite numbers"),
+    ("nan_axis", "axis direction is not finite"),
+    ("reversed_limit", "lower end above its upper end"),
+    ("not_an_object", "must be a JSON object"),
 ])
 def test_bad_twin_is_refused(tmp_path, capsys, case, expect):
     meshes = box_cabinet_meshes()
@@ -56,6 +61,14 @@ def test_bad_twin_is_refused(tmp_path, capsys, case, expect):
         _edit_twin(twin, lambda d: d["joints"][1].update(parent="shelf"))
     if case == "two_parents":
         _edit_twin(twin, lambda d: d["joints"][1].update(child="door"))
+    if case == "nan_value":
+        _edit_twin(twin, lambda d: d["joints"][0].update(value_end=float("nan")))
+    if case == "nan_axis":
+        _edit_twin(twin, lambda d: d["joints"][0]["axis"].update(direction=[float("nan"), 0, 1]))
+    if case == "reversed_limit":
+        _edit_twin(twin, lambda d: d["joints"][0].update(limit=[1.0, -1.0]))
+    if case == "not_an_object":
+        (twin / "twin.json").write_text("[1, 2]")
     rc, line = _run(capsys, "export", str(twin), *CHEAP)
     assert rc == 2
     assert line.startswith("error: ") and expect in line
