@@ -10,9 +10,12 @@ HELP = "Benchmark a suite of objects end to end: tables (results.md/json) and pl
 
 def _ints(s: str) -> list[int]:
     try:
-        return [int(x) for x in s.split(",") if x.strip()]
+        out = [int(x) for x in s.split(",") if x.strip()]
     except ValueError:
         raise argparse.ArgumentTypeError(f"{s!r} is not a comma-separated list of integers, e.g. 0,1,2")
+    if any(x < 0 for x in out):
+        raise argparse.ArgumentTypeError(f"{s!r}: seeds are 0 or more, e.g. 0,1,2")
+    return out
 
 
 def _names(s: str) -> list[str]:

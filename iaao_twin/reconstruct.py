@@ -153,10 +153,27 @@ def _stage_gaussians(cap: Capture, cfg: ReconstructConfig, notes: list[str]) -> 
     return {name: StateData(samples, images, *fused[name]) for name, (samples, images) in raw.items()}, voxel
 
 
+def _check_options(cfg: ReconstructConfig) -> None:
+    """UserError for an option out of its range (before any work)."""
+    checks = [
+        ("--voxel", cfg.voxel, np.isfinite(cfg.voxel) and cfg.voxel >= 0, "0 (automatic) or a positive size"),
+        ("--points-per-state", cfg.points_per_state, cfg.points_per_state >= 1000, "at least 1000"),
+        ("--min-part-fraction", cfg.min_part_fraction, 0 < cfg.min_part_fraction < 0.5, "between 0 and 0.5"),
+        ("--max-parts", cfg.max_parts, cfg.max_parts >= 0, "0 or more"),
+        ("--min-confidence", cfg.min_confidence, 0 <= cfg.min_confidence <= 1, "between 0 and 1"),
+        ("--changed-share", cfg.changed_share, 0 <= cfg.changed_share <= 1, "between 0 and 1"),
+        ("--seed", cfg.seed, cfg.seed >= 0, "0 or more"),
+    ]
+    for name, value, ok, wanted in checks:
+        if not ok:
+            raise UserError(f"{name} {value}: choose {wanted}; see iaao-twin reconstruct --help")
+
+
 def reconstruct(cfg: ReconstructConfig) -> ReconstructResult:
     """Run every stage on cfg.capture and write the twin folder cfg.out atomically."""
     if cfg.capture is None or cfg.out is None:
         raise UserError("reconstruct needs a capture folder and -o TWIN; see iaao-twin reconstruct --help")
+    _check_options(cfg)
     check_output_dir(Path(cfg.out), cfg.overwrite)  # fail before the work, not after
     _quiet_open3d()
     timer = _Timer(cfg.progress)

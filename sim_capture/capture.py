@@ -88,6 +88,8 @@ def resolve_source(source: str) -> Source:
 def validate_config(cfg: CaptureConfig) -> None:
     if cfg.views < 1:
         raise UserError(f"--views {cfg.views}: a capture needs at least 1 view per state (64 is the default)")
+    if cfg.seed < 0:
+        raise UserError(f"--seed {cfg.seed}: choose 0 or more")
     if not 16 <= cfg.resolution <= 4096:
         raise UserError(f"--resolution {cfg.resolution}: choose 16 to 4096 pixels")
     if not 5.0 <= cfg.fov_deg <= 150.0:

@@ -30,6 +30,9 @@ def test_plan_and_option_errors(tmp_path):
     # a bad option is refused before anything is written
     assert cli.main(["bench", "cabinet", "-o", str(tmp_path / "o"), "--views", "1"]) == 2
     assert not (tmp_path / "o").exists()
+    with pytest.raises(SystemExit) as e:  # argparse's own error line, exit 2
+        cli.main(["bench", "cabinet", "-o", str(tmp_path / "o"), "--seeds", "0,-1"])
+    assert e.value.code == 2 and not (tmp_path / "o").exists()
 
 
 def test_partnet_folder_suite(shared_assets, tmp_path):

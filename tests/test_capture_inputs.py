@@ -108,6 +108,10 @@ def test_zero_views(asset_dir, tmp_path, capsys):
     _run_fails(capsys, [str(asset_dir), "-o", str(tmp_path / "o"), "--views", "0"], tmp_path / "o", "at least 1 view")
 
 
+def test_negative_seed(asset_dir, tmp_path, capsys):  # numpy's ValueError before
+    _run_fails(capsys, [str(asset_dir), "-o", str(tmp_path / "o"), "--seed", "-1"], tmp_path / "o", "--seed -1")
+
+
 def test_nothing_moves(asset_dir, tmp_path, capsys):
     _run_fails(capsys, [str(asset_dir), "-o", str(tmp_path / "o"), "--joints", "hinge", "--state", "hinge=0.5:0.5"],
                tmp_path / "o", "no joint")

@@ -170,6 +170,15 @@ def test_a_y_up_capture_reconstructs_with_no_gravity(cabinet, tmp_path):
         assert _axis_err_deg(j.direction, R @ g.direction) < 1.0
 
 
+@pytest.mark.parametrize("option", [["--voxel", "-1"], ["--points-per-state", "0"], ["--min-part-fraction", "2"],
+                                    ["--min-confidence", "5"], ["--changed-share", "-1"], ["--seed", "-1"]])
+def test_options_out_of_range_are_refused_before_working(cabinet, tmp_path, capsys, option):
+    # --points-per-state 0 raised a ValueError and --seed -1 numpy's; the others ran and gave odd twins
+    rc = main(["reconstruct", str(cabinet), "-o", str(tmp_path / "twin"), "--no-progress", *option])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and err[-1].startswith(f"error: {option[0]} ") and not (tmp_path / "twin").exists()
+
+
 def test_refuses_non_empty_output_before_working(cabinet, tmp_path):
     out = tmp_path / "twin"
     out.mkdir()
