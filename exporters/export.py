@@ -52,8 +52,10 @@ class ExportConfig:
     def check(self) -> None:
         if not (self.density > 0 and np.isfinite(self.density)):
             raise UserError(f"--density must be a positive number of kg/m^3, got {self.density}")
-        if self.damping < 0 or self.friction < 0:
-            raise UserError("--damping and --friction must not be negative")
+        if not all(np.isfinite(v) and v >= 0 for v in (self.damping, self.friction)):  # NaN went into the MJCF
+            raise UserError(f"--damping and --friction must be numbers 0 or more, got {self.damping}, {self.friction}")
+        if self.jobs < 0:
+            raise UserError(f"--jobs must be 0 (one per CPU core) or more, got {self.jobs}")
 
 
 @dataclass

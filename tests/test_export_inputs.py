@@ -94,6 +94,8 @@ def test_failed_reexport_keeps_the_old_one(tmp_path, capsys):
     (["export", "--from-urdf", "{tmp}"], "-o OUT"),
     (["export", "{twin}", "--density", "-3"], "--density"),
     (["export", "{twin}", "--max-hulls", "0"], "--max-hulls"),
+    (["export", "{twin}", "--friction", "nan"], "--damping and --friction"),  # NaN went into the MJCF
+    (["export", "{twin}", "--jobs", "-3"], "--jobs"),
     (["verify", "{twin}"], "run `iaao-twin export"),
 ])
 def test_bad_arguments(tmp_path, capsys, argv, expect):
