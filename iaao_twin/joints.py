@@ -87,7 +87,7 @@ class Joint:
         if not np.all(np.isfinite(values)):
             raise ValueError(f"joint {name}: values, limit and axis origin must be finite numbers")
         return cls(
-            name=str(d.get("name", d.get("id"))),
+            name=name,
             type=d["type"],
             parent=str(d["parent"]),
             child=str(d["child"]),
