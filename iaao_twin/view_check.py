@@ -111,12 +111,13 @@ def check_views(depth_m: np.ndarray, mask: np.ndarray | None, K_cv: np.ndarray, 
         raise UserError(f"state {state_name}: the views do not line up as given ({given:.0%} of sampled points "
                         f"seen again by the nearest views) but line up {name} ({best:.0%}); {fix} "
                         "(DESIGN.md: OpenGL camera-to-world, depth in millimetres with factor 0.001)")
-    problem = (f"state {state_name}: only {given:.0%} of sampled points are seen again by the nearest views; "
-               "check the camera poses (OpenGL camera-to-world), intrinsics and depth units (no other usual reading "
-               "does better)")
+    problem = (f"state {state_name}: only {given:.0%} of sampled points are seen again by the nearest of its "
+               f"{len(depth_m)} views; check the camera poses (OpenGL camera-to-world), intrinsics and depth units "
+               "(no other usual reading does better)")
     if given < cfg.refuse_below:
         raise UserError(problem)
-    return given, problem
+    # 3 or 4 views far apart see little of the same surface: 0.35-0.91 on four real captures' views
+    return given, problem + ", unless the views stand far apart"
 
 
 
