@@ -82,7 +82,9 @@ class CaptureState:
         m = _read_image(p, self, "mask")
         if m.ndim == 3:
             m = m[..., 0]
-        return self._undistort((m > 127).astype(np.uint8), nearest=True) > 0
+        # 255 = object; a 1-bit PNG (bool) or a 0/1 mask holds 1 for the object, and `> 127` lost it all
+        obj = m if m.dtype == bool else m > (0 if m.max(initial=0) <= 1 else 127)
+        return self._undistort(obj.astype(np.uint8), nearest=True) > 0
 
     def _undistort(self, img: np.ndarray, nearest: bool) -> np.ndarray:
         """img (H, W[, C]) resampled to the pinhole camera of K_cv (the same K, no distortion); as it is

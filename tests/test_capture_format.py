@@ -47,6 +47,18 @@ def test_a_grey_rgb_image_reads_as_three_channels(tmp_path):
     assert rgb.shape == (128, 128, 3) and (rgb == 77).all()
 
 
+@pytest.mark.parametrize("kind", ["255", "0/1", "1-bit"])
+def test_masks_read_as_255_0_1_or_1_bit(tmp_path, kind):
+    st = _state(tmp_path)
+    st.frames[0].mask_path = tmp_path / "mask.png"
+    obj = np.zeros((128, 128), bool)
+    obj[40:90, 30:70] = True
+    img = {"255": Image.fromarray(obj.astype(np.uint8) * 255), "0/1": Image.fromarray(obj.astype(np.uint8)),
+           "1-bit": Image.fromarray(obj).convert("1")}[kind]
+    img.save(st.frames[0].mask_path)
+    assert np.array_equal(st.load_mask(0), obj)
+
+
 @pytest.mark.parametrize("edit, message", [
     ({"camera_model": "OPENCV_FISHEYE"}, "camera_model OPENCV_FISHEYE is not supported"),
     ({"k1": "strong"}, "must be numbers"),
