@@ -47,6 +47,9 @@ _READINGS = (
      lambda T: np.linalg.inv(T) @ GL_TO_CV, 1.0, 1.0),
     ("with the depth 1000 times smaller", "divide depth_unit_scale_factor by 1000", lambda T: T, 1e-3, 1.0),
     ("with the depth 1000 times larger", "multiply depth_unit_scale_factor by 1000", lambda T: T, 1e3, 1.0),
+    # camera positions in centimetres beside depth in millimetres, or the reverse
+    ("with the depth 10 times smaller", "divide depth_unit_scale_factor by 10", lambda T: T, 0.1, 1.0),
+    ("with the depth 10 times larger", "multiply depth_unit_scale_factor by 10", lambda T: T, 10.0, 1.0),
     # images resized without their intrinsics
     ("with intrinsics for images twice as large", "halve fl_x, fl_y, cx and cy", lambda T: T, 1.0, 0.5),
     ("with intrinsics for images half as large", "double fl_x, fl_y, cx and cy", lambda T: T, 1.0, 2.0),

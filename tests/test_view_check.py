@@ -33,6 +33,8 @@ def test_a_capture_in_the_conventions_agrees_and_passes(views):
     (lambda D, T: (D, np.linalg.inv(T @ GL_TO_CV)), "OpenCV world-to-camera"),
     (lambda D, T: (D * 1000.0, T), "divide depth_unit_scale_factor by 1000"),
     (lambda D, T: (D / 1000.0, T), "multiply depth_unit_scale_factor by 1000"),
+    (lambda D, T: (D * 10.0, T), "divide depth_unit_scale_factor by 10"),
+    (lambda D, T: (D / 10.0, T), "multiply depth_unit_scale_factor by 10"),
     ("K x 2", "halve fl_x, fl_y, cx and cy"),  # the images were halved, their intrinsics kept
     ("K / 2", "double fl_x, fl_y, cx and cy"),
 ])
