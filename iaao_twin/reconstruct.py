@@ -420,7 +420,8 @@ class Explanation:
 
 
 def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, voxel: float,
-                    min_points: int, cfg: ReconstructConfig, tie: float = 0.01) -> tuple[Explanation, int]:
+                    min_points: int, cfg: ReconstructConfig, tie: float = 0.01,
+                    tie_free: float = 0.03) -> tuple[Explanation, int]:
     """The simplest explanation over the global alignment and its alternatives (a symmetric body's other
     turns), and how many were worked out: the fewest unexplained moved points (within `tie` of the best),
     then the least travel (a box turned round with its flaps swapped explains the data as well as its
@@ -431,6 +432,10 @@ def _explain_states(data: dict[str, StateData], al: global_align.AlignResult, vo
     180-degree turn at 64 x 512 px cost 77 s; its right explanation leaves 12 % of the points unexplained,
     interior seen in one state only, so the data term alone could not rule the turn out)."""
     S, E = data["start"].g, data["end"].g
+    if not cfg.gravity:
+        # turns about any axis: a two-plate body (the laptop) is explained as fully with its lid as the base,
+        # turned 120 degrees (0.0001 of the moved points unexplained against 0.023, 0.45 travel against 0.24)
+        tie = tie_free
     turns = []
     for G in [al.T_start_from_end] + al.alternatives:
         # a lower bound of the floor, before the change detection: the points with an end point within tau
