@@ -52,3 +52,21 @@ def test_sapien_cabinet_door_and_drawer(cabinet, tmp_path):
     assert main(["evaluate", str(tmp_path / "twin")]) == 0
     metrics = json.loads((tmp_path / "twin" / "metrics.json").read_text())
     assert metrics["summary"]["n_matched"] == 2
+
+
+def test_sapien_laptop_without_gravity_keeps_its_base(tmp_path):
+    # a two-plate body is explained as fully with its lid as the base: with all turns worked out and the
+    # tie of 0.01 the lid was taken, turned 120 degrees (0.0001 of the moved points unexplained, against
+    # 0.023 for the right turn); within 0.03 the least travel decides
+    from iaao_twin.joints import rotation_angle_deg
+
+    cap = tmp_path / "laptop"
+    assert main(["capture", "laptop", "-o", str(cap), "--views", "32", "--resolution", "256"]) == 0
+    res = reconstruct(ReconstructConfig(capture=cap, out=tmp_path / "twin", gravity=False, progress=False))
+    gt = json.loads((cap / "gt" / "gt.json").read_text())
+    G = np.array(gt["global_motion"])
+    assert rotation_angle_deg(res.twin.global_motion[:3, :3] @ G[:3, :3].T) < 0.5
+    g = Joint.from_dict(gt["joints"][0])
+    (j,) = res.twin.joints
+    assert _axis_err_deg(j.direction, g.direction) < 0.5
+    assert abs(abs(j.value_end - j.value_start) - abs(g.value_end - g.value_start)) < np.deg2rad(0.5)
