@@ -198,12 +198,10 @@ def backproject_state(state: CaptureState, edge_rel: float = 0.02, min_cos: floa
         pool.shutdown(cancel_futures=True)
     if not np.any(depths > 0):
         raise empty_depth_error(state.name)
-    if not out["points"]:
-        raise UserError(f"state {state.name}: no object pixel has valid depth in any view; "
-                        "check the depth PNGs (millimetres, 0 = no measurement) and the masks")
-    if len(out["points"]) < MIN_VIEWS:
+    if len(out["points"]) < MIN_VIEWS:  # none at all included
         raise UserError(f"state {state.name}: only {len(out['points'])} of its {V} views have object pixels with "
-                        f"valid depth; at least {MIN_VIEWS} are needed (check the depth PNGs and the masks)")
+                        f"valid depth; at least {MIN_VIEWS} are needed (check the depth PNGs, millimetres with "
+                        "0 = no measurement, and the masks)")
     images = StateImages(depths, masks, rgbs, K, np.stack([f.T_world_cam_gl for f in state.frames]), noise)
     return PixelSamples(**{k: np.concatenate(v) for k, v in out.items()}), images
 

@@ -106,7 +106,7 @@ def check_views(depth_m: np.ndarray, mask: np.ndarray | None, K_cv: np.ndarray, 
     the agreement is below refuse_below. Arrays as in agreement.
     """
     given = agreement(depth_m, mask, K_cv, T_world_cam_gl, cfg)
-    if given >= cfg.min_agreement or len(depth_m) < 2:
+    if given >= cfg.min_agreement:
         return given, None
     best, name, fix = max((agreement(depth_m * factor, mask, np.diag([f, f, 1.0]) @ K_cv, pose(T_world_cam_gl), cfg),
                            name, fix) for name, fix, pose, factor, f in _READINGS)
