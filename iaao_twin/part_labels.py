@@ -103,7 +103,7 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
                   tau: float, graphs: tuple[csr_matrix, csr_matrix] | None = None,
                   visibility: tuple[StateImages, StateImages, np.ndarray, float] | None = None,
                   k: int = 8, colors: tuple[np.ndarray, np.ndarray] | None = None,
-                  delta_e: float = 20.0) -> tuple[np.ndarray, np.ndarray]:
+                  delta_e: float = 20.0, proposals=None) -> tuple[np.ndarray, np.ndarray]:
     """Label every point of both states with the motion that explains it (see the module docstring).
 
     ps, ns : (n, 3) start points and normals; qe, ne : (m, 3) end points and normals in the start world.
@@ -113,6 +113,8 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
     nearest sources and points the sources reached.
     visibility : (start images, end images, T_end_from_start (4, 4) world to world, margin).
     colors : (start (n, 3), end (m, 3)) the points' colours in [0, 1], for the graphs' colour edges.
+    proposals : a proposal_vote.StateProposals: the points several motions explain take the label of their
+    proposal where it has one of theirs, and count as explained.
     Returns (labels_start (n,), labels_end (m,)), -1 = no label allowed.
     """
     inv = [np.linalg.inv(T) for T in motions]
@@ -125,11 +127,14 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
         obs_s, obs_e, T_es, margin = visibility
         possible_s = _possible(ps, fits_s, [T_es @ T for T in motions], obs_e, margin)
         possible_e = _possible(qe, fits_e, inv, obs_s, margin)
+    decided = (None, None) if proposals is None else proposals.decided(ps, ns, qe, ne, fits_s, fits_e, motions, tau)
     out = []
     for i, (P, N, fits, possible) in enumerate(((ps, ns, fits_s, possible_s), (qe, ne, fits_e, possible_e))):
         g = None if graphs is None else graphs[i]
         allowed = np.where(fits.any(1, keepdims=True), fits, True if possible is None else possible)
         lab = np.where(fits.sum(1) == 1, np.argmax(fits, 1), -1)
+        if decided[i] is not None:
+            lab = np.where(decided[i] >= 0, decided[i], lab)
         if g is not None:
             if colors is not None:
                 g = _cut_colour_edges(g, colors[i], fits.sum(1) > 1, delta_e)

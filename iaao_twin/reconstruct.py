@@ -24,8 +24,8 @@ from scipy.spatial import cKDTree
 
 from . import gaussians as gs
 from . import (axis_snap, global_align, ground_cap, hinge_flip, hinge_search, hinge_valley, joint_fit,
-               kinematic_tree, moving_parts, neighbours, part_labels, part_mesh, part_motion, slide_cavity,
-               slide_walls, small_parts, summary_plot, view_check)
+               kinematic_tree, moving_parts, neighbours, part_labels, part_mesh, part_motion, proposal_vote,
+               slide_cavity, slide_walls, small_parts, summary_plot, view_check)
 from .capture_format import Capture, load_capture
 from .errors import UserError
 from .fsutil import atomic_output_dir, check_output_dir
@@ -60,6 +60,9 @@ class ReconstructConfig:
     features: bool = field(default=True, metadata={
         "help": "part motions from SIFT correspondences across the states (use --no-features for "
                 "untextured objects to go straight to the shape-prior search)"})
+    proposals: bool = field(default=True, metadata={
+        "help": "view-consistent mask proposals (stages 2-4) decide the points that several motions explain "
+                "(a part sliding along itself); see proposal_vote.py"})
     refine_2d3d: bool = field(default=False, metadata={
         "help": "refine each part's motion against the other state's depth/mask/colour images (torch); "
                 "off by default: measured to loosen ICP's fit on clean SAPIEN captures"})
@@ -86,8 +89,10 @@ class ReconstructResult:
                 "global_motion": np.asarray(self.twin.global_motion).tolist(), "timings": self.timings}
 
 
-STAGES = ("load", "gaussians", "global_align", "moving_parts", "part_motion", "part_labels", "refine_motion",
-          "small_parts", "kinematic_tree", "joint_fit", "part_mesh", "write")
+# every timed stage, in order, for the progress bar (it had 12 of the 15 and ran past its end)
+STAGES = ("load", "gaussians", "global_align", "moving_parts", "part_motion", "proposals", "part_labels",
+          "refine_motion", "small_parts", "hinge_flip", "kinematic_tree", "axis_snap", "hinge_search", "joint_fit",
+          "part_mesh", "write")
 
 
 class _Timer:
@@ -272,6 +277,11 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
             ex, found = again, again.parts
             motions, rescanned = _found_motions(found, S, Q, Qn, tree_found, voxel, notes)
         _join_turned_alike(found, motions, rescanned, S, tree_found, Qn, voxel, notes)
+    props = None
+    with timer("proposals"):
+        if cfg.proposals and found:  # with no moving part, no point is explained by several motions
+            props = proposal_vote.state_proposals((cap.start, cap.end), (data["start"], data["end"]),
+                                                  proposal_vote.ProposalVoteConfig(), seed=cfg.seed)
     with timer("part_labels"):
         # 2 voxels: 3 let the labels cross the 1.4 cm gap between the cabinet's door and drawer (measured:
         # cabinet CD-m 8.0 -> 3.0, 1.5 voxels cut surfaces apart and gave 10)
@@ -280,7 +290,10 @@ def _run(cfg: ReconstructConfig, timer: _Timer) -> ReconstructResult:
         lab_s, lab_e = part_labels.assign_labels(
             S.points, S.normals, Q, Qn, motions, tau, graphs=graphs,
             visibility=(data["start"].images, data["end"].images, np.linalg.inv(G), margin),
-            colors=(S.colors, E.colors))
+            colors=(S.colors, E.colors), proposals=props)
+        if props is not None:
+            notes.append(f"proposals: {props.n_decided[0]} start and {props.n_decided[1]} end points that several "
+                         "motions explain took their proposal's label (see proposal_vote)")
         for k, p in enumerate(found, start=1):
             # a part is known by the inliers it was found with: if the labels gave it no point of a state
             # (its points explained by other motions too, seen on 179's small part), those inliers stand in
