@@ -113,8 +113,8 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
     nearest sources and points the sources reached.
     visibility : (start images, end images, T_end_from_start (4, 4) world to world, margin).
     colors : (start (n, 3), end (m, 3)) the points' colours in [0, 1], for the graphs' colour edges.
-    proposals : a proposal_vote.StateProposals: the points several motions explain take the label of their
-    proposal where it has one of theirs, and count as explained.
+    proposals : a proposal_vote.StateProposals: the points that the base's motion and others explain take
+    their proposal's label where it is one of theirs, and count as explained.
     Returns (labels_start (n,), labels_end (m,)), -1 = no label allowed.
     """
     inv = [np.linalg.inv(T) for T in motions]

@@ -61,8 +61,8 @@ class ReconstructConfig:
         "help": "part motions from SIFT correspondences across the states (use --no-features for "
                 "untextured objects to go straight to the shape-prior search)"})
     proposals: bool = field(default=True, metadata={
-        "help": "view-consistent mask proposals (stages 2-4) decide the points that several motions explain "
-                "(a part sliding along itself); see proposal_vote.py"})
+        "help": "view-consistent mask proposals (stages 2-4) decide the points that the base's motion and a "
+                "part's both explain (a part sliding along itself); see proposal_vote.py"})
     refine_2d3d: bool = field(default=False, metadata={
         "help": "refine each part's motion against the other state's depth/mask/colour images (torch); "
                 "off by default: measured to loosen ICP's fit on clean SAPIEN captures"})
