@@ -15,9 +15,10 @@ whole proposal onto its partner. So for each pair and each part motion, the shar
 points that the motion puts on the end proposal's surface (normals agreeing) and the share of the end
 one's that its inverse puts on the start one's are averaged; the best motion, when it reaches `min_share`
 and beats every other by `margin`, is the pair's label (the blade's slide carries all of it, staying put
-only its overlap). The points of the pair that the base's motion and others explain take that label where
-it is one of theirs; a point one motion explains keeps its label, and so does one that only parts' motions
-explain (a closed door's proposal may hold the edge of the drawer beside it).
+only its overlap). The points of the pair that the base's motion and others explain take that label where it
+is one of theirs (not the base's label when a share of the pair's points only parts' motions explain: such a
+pair straddles a part's edge and the body); a point one motion explains keeps its label, and so does one that
+only parts' motions explain (a closed door's proposal may hold the edge of the drawer beside it).
 """
 
 from __future__ import annotations
@@ -49,6 +50,10 @@ class ProposalVoteConfig:
     min_share: float = 0.6  # a pair's motion must carry at least this mean share of it onto its partner ...
     margin: float = 0.15  # ... and this much more than any other motion does
     fit_points: int = 4000  # points per proposal used for the shares (a seeded subsample)
+    # a pair that the base's motion takes decides nothing when this share of either proposal's points only
+    # parts' motions explain: it straddles a part's edge and the body (asym_desk with depth noise at 32 x 256:
+    # 0.19 and 0.18 in its straddling pair, at most 0.03 in the body's other proposals on eight captures)
+    max_moved: float = 0.05
 
 
 def gaussian_proposals(state: CaptureState, samples, pixel_to_gauss: np.ndarray, points: np.ndarray,
@@ -117,6 +122,25 @@ def pair_labels(prop_s: np.ndarray, prop_e: np.ndarray, pairs: list[tuple[int, i
     return out_s, out_e
 
 
+def moved_share(prop: np.ndarray, fits: np.ndarray, k: int) -> np.ndarray:
+    """(k,) the share of each proposal's points that only parts' motions explain (fits (n, L) bool, column 0
+    the base's; prop (n,) ids, -1 = none)."""
+    ok = prop >= 0
+    moved = fits[:, 1:].any(1) & ~fits[:, 0]
+    size = np.bincount(prop[ok], minlength=k)[:k]
+    return np.bincount(prop[ok], weights=moved[ok], minlength=k)[:k] / np.maximum(size, 1)
+
+
+def refuse_straddling(lab_s: np.ndarray, lab_e: np.ndarray, pairs: list[tuple[int, int, float]],
+                      moved_s: np.ndarray, moved_e: np.ndarray, max_moved: float) -> None:
+    """In place: the pairs labelled with the base's motion (0) whose start or end proposal has more than
+    max_moved of its points moved (moved_share) get no label: a piece that stayed put holds no point that
+    only a part's motion explains, so such a pair holds a part's edge too."""
+    for i, j, _ in pairs:
+        if lab_s[i] == 0 and (moved_s[i] > max_moved or moved_e[j] > max_moved):
+            lab_s[i] = lab_e[j] = -1
+
+
 def decide(prop: np.ndarray, label: np.ndarray, fits: np.ndarray) -> np.ndarray:
     """(n,) the label each point that the base's motion and another explain takes from its proposal (-1 =
     none): the proposal's label (label (k,)) where the point fits it. prop (n,) ids (-1 = none); fits (n, L)
@@ -152,6 +176,8 @@ class StateProposals:
         and (m, L)."""
         lab_s, lab_e = pair_labels(self.start, self.end, self.pairs, ps, ns, qe, ne, motions, tau, self.config,
                                    self.seed)
+        refuse_straddling(lab_s, lab_e, self.pairs, moved_share(self.start, fits_s, len(lab_s)),
+                          moved_share(self.end, fits_e, len(lab_e)), self.config.max_moved)
         out = decide(self.start, lab_s, fits_s), decide(self.end, lab_e, fits_e)
         self.n_decided = tuple(int((d >= 0).sum()) for d in out)
         return out

@@ -82,3 +82,19 @@ def test_the_mask_grid_is_finer_for_an_object_that_covers_little_of_the_image():
     mask[:] = False
     mask[:, 250:260, 250:260] = True
     assert work_size(SimpleNamespace(mask=mask), np.arange(2), ProposalVoteConfig()) == 256
+
+
+def test_a_pair_that_straddles_a_part_and_the_body_does_not_give_the_part_to_the_base():
+    ps, ns, qe, ne, is_rod, motions = _scene()
+    # one proposal holds the plate and the whole rod: staying put carries most of it onto its partner, but the
+    # rod's near stretch (start) and far end (end) only the slide explains
+    prop = np.zeros(len(ps), int)
+    both = is_rod & (ps[:, 0] > 0.395)
+    fits_s = np.c_[~is_rod | both, is_rod]
+    end_both = is_rod & (qe[:, 0] < 1.005)
+    fits_e = np.c_[~is_rod | end_both, is_rod]
+    for max_moved, decided_as_base in ((1.0, True), (ProposalVoteConfig().max_moved, False)):
+        props = StateProposals(prop, prop, [(0, 0, 1.0)], ProposalVoteConfig(max_moved=max_moved))
+        out_s, out_e = props.decided(ps, ns, qe, ne, fits_s, fits_e, motions, TAU)
+        assert ((out_s[both] == 0).all() and (out_e[end_both] == 0).all()) == decided_as_base
+        assert (out_s == -1).all() == (not decided_as_base)
