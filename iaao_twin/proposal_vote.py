@@ -52,7 +52,8 @@ class ProposalVoteConfig:
     fit_points: int = 4000  # points per proposal used for the shares (a seeded subsample)
     # a pair that the base's motion takes decides nothing when this share of either proposal's points only
     # parts' motions explain: it straddles a part's edge and the body (asym_desk with depth noise at 32 x 256:
-    # 0.19 and 0.18 in its straddling pair, at most 0.03 in the body's other proposals on eight captures)
+    # 0.19 and 0.18 in its straddling pair; 0.000-0.029 in the other base pairs of the captures probed, but
+    # 101085 with noise's 0.085, refused too)
     max_moved: float = 0.05
 
 
