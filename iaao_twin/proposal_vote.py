@@ -16,9 +16,10 @@ points that the motion puts on the end proposal's surface (normals agreeing) and
 one's that its inverse puts on the start one's are averaged; the best motion, when it reaches `min_share`
 and beats every other by `margin`, is the pair's label (the blade's slide carries all of it, staying put
 only its overlap). The points of the pair that the base's motion and others explain take that label where it
-is one of theirs (not the base's label when a share of the pair's points only parts' motions explain: such a
-pair straddles a part's edge and the body); a point one motion explains keeps its label, and so does one that
-only parts' motions explain (a closed door's proposal may hold the edge of the drawer beside it).
+is one of theirs (when a share of a base pair's points only parts' motions explain, the pair straddles a
+part's edge and the body, and its points near those moved ones are left alone); a point one motion explains
+keeps its label, and so does one that only parts' motions explain (a closed door's proposal may hold the edge
+of the drawer beside it).
 """
 
 from __future__ import annotations
@@ -50,11 +51,15 @@ class ProposalVoteConfig:
     min_share: float = 0.6  # a pair's motion must carry at least this mean share of it onto its partner ...
     margin: float = 0.15  # ... and this much more than any other motion does
     fit_points: int = 4000  # points per proposal used for the shares (a seeded subsample)
-    # a pair that the base's motion takes decides nothing when this share of either proposal's points only
-    # parts' motions explain: it straddles a part's edge and the body (asym_desk with depth noise at 32 x 256:
-    # 0.19 and 0.18 in its straddling pair; 0.000-0.029 in the other base pairs of the captures probed, but
-    # 101085 with noise's 0.085, refused too)
+    # a pair that the base's motion takes straddles a part's edge and the body when more than this share of
+    # either proposal's points only parts' motions explain (asym_desk with depth noise at 32 x 256: 0.19 and
+    # 0.18 in its straddling pair; 0.000-0.029 in the other base pairs of the captures probed, but 101085's
+    # 0.085 with noise and 0.19 / 0.14 clean) ...
     max_moved: float = 0.05
+    # ... and it decides no point nearer than this many fit distances (tau) to such a moved point of its
+    # proposal: in asym_desk's pair 0.19 of the decisions within 1 tau were right, 0.69 within 1-2, 0.99 at
+    # 2-4; in 101085's clean pairs 0.72-0.99, 0.89-1.00, 0.97-1.00
+    keep_off: float = 2.0
 
 
 def gaussian_proposals(state: CaptureState, samples, pixel_to_gauss: np.ndarray, points: np.ndarray,
@@ -132,14 +137,32 @@ def moved_share(prop: np.ndarray, fits: np.ndarray, k: int) -> np.ndarray:
     return np.bincount(prop[ok], weights=moved[ok], minlength=k)[:k] / np.maximum(size, 1)
 
 
-def refuse_straddling(lab_s: np.ndarray, lab_e: np.ndarray, pairs: list[tuple[int, int, float]],
-                      moved_s: np.ndarray, moved_e: np.ndarray, max_moved: float) -> None:
-    """In place: the pairs labelled with the base's motion (0) whose start or end proposal has more than
-    max_moved of its points moved (moved_share) get no label: a piece that stayed put holds no point that
-    only a part's motion explains, so such a pair holds a part's edge too."""
+def straddling(lab_s: np.ndarray, lab_e: np.ndarray, pairs: list[tuple[int, int, float]], moved_s: np.ndarray,
+               moved_e: np.ndarray, max_moved: float) -> tuple[np.ndarray, np.ndarray]:
+    """Bool (k_s,), (k_e,): the proposals of the pairs labelled with the base's motion (0) whose start or end
+    proposal has more than max_moved of its points moved (moved_share): a piece that stayed put holds no
+    point that only a part's motion explains, so such a pair holds a part's edge too."""
+    out_s, out_e = np.zeros(len(lab_s), bool), np.zeros(len(lab_e), bool)
     for i, j, _ in pairs:
         if lab_s[i] == 0 and (moved_s[i] > max_moved or moved_e[j] > max_moved):
-            lab_s[i] = lab_e[j] = -1
+            out_s[i] = out_e[j] = True
+    return out_s, out_e
+
+
+def near_moved(prop: np.ndarray, points: np.ndarray, fits: np.ndarray, which: np.ndarray,
+               radius: float) -> np.ndarray:
+    """(n,) bool: the points of the proposals marked in which (k,) bool that lie within radius of a point of
+    the same proposal that only parts' motions explain. prop (n,) ids (-1 = none), points (n, 3), fits (n, L)
+    bool, column 0 the base's."""
+    out = np.zeros(len(prop), bool)
+    moved = fits[:, 1:].any(1) & ~fits[:, 0]
+    for pid in np.flatnonzero(which):
+        member = prop == pid
+        src = member & moved
+        if src.any():
+            idx = np.flatnonzero(member)
+            out[idx] = cKDTree(points[src]).query(points[idx], distance_upper_bound=radius)[0] <= radius
+    return out
 
 
 def decide(prop: np.ndarray, label: np.ndarray, fits: np.ndarray) -> np.ndarray:
@@ -177,9 +200,12 @@ class StateProposals:
         and (m, L)."""
         lab_s, lab_e = pair_labels(self.start, self.end, self.pairs, ps, ns, qe, ne, motions, tau, self.config,
                                    self.seed)
-        refuse_straddling(lab_s, lab_e, self.pairs, moved_share(self.start, fits_s, len(lab_s)),
-                          moved_share(self.end, fits_e, len(lab_e)), self.config.max_moved)
+        str_s, str_e = straddling(lab_s, lab_e, self.pairs, moved_share(self.start, fits_s, len(lab_s)),
+                                  moved_share(self.end, fits_e, len(lab_e)), self.config.max_moved)
+        r = self.config.keep_off * tau
         out = decide(self.start, lab_s, fits_s), decide(self.end, lab_e, fits_e)
+        out[0][near_moved(self.start, ps, fits_s, str_s, r)] = -1
+        out[1][near_moved(self.end, qe, fits_e, str_e, r)] = -1
         self.n_decided = tuple(int((d >= 0).sum()) for d in out)
         return out
 

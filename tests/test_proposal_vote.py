@@ -84,17 +84,21 @@ def test_the_mask_grid_is_finer_for_an_object_that_covers_little_of_the_image():
     assert work_size(SimpleNamespace(mask=mask), np.arange(2), ProposalVoteConfig()) == 256
 
 
-def test_a_pair_that_straddles_a_part_and_the_body_does_not_give_the_part_to_the_base():
+def test_a_pair_that_straddles_a_part_and_the_body_leaves_the_points_by_the_parts_edge_alone():
     ps, ns, qe, ne, is_rod, motions = _scene()
-    # one proposal holds the plate and the whole rod: staying put carries most of it onto its partner, but the
-    # rod's near stretch (start) and far end (end) only the slide explains
-    prop = np.zeros(len(ps), int)
-    both = is_rod & (ps[:, 0] > 0.395)
-    fits_s = np.c_[~is_rod | both, is_rod]
-    end_both = is_rod & (qe[:, 0] < 1.005)
-    fits_e = np.c_[~is_rod | end_both, is_rod]
-    for max_moved, decided_as_base in ((1.0, True), (ProposalVoteConfig().max_moved, False)):
-        props = StateProposals(prop, prop, [(0, 0, 1.0)], ProposalVoteConfig(max_moved=max_moved))
-        out_s, out_e = props.decided(ps, ns, qe, ne, fits_s, fits_e, motions, TAU)
-        assert ((out_s[both] == 0).all() and (out_e[end_both] == 0).all()) == decided_as_base
-        assert (out_s == -1).all() == (not decided_as_base)
+    x_s, x_e = ps[:, 0], qe[:, 0]
+    # one proposal holds the plate and the rod's near end (x < 0.42): staying put carries most of it onto its
+    # partner, but the rod's stretch x < 0.4 only the slide explains, and the slide also puts the plate's
+    # stretch x <= 0.6 (start) or x >= 0.8 (end) on the plate
+    prop_s = np.where(~is_rod | (x_s < 0.42), 0, -1)
+    prop_e = np.where(~is_rod | (x_e < 0.82), 0, -1)
+    fits_s = np.c_[~is_rod | (x_s > 0.395), is_rod | (x_s < 0.605)]
+    fits_e = np.c_[~is_rod | (x_e < 1.005), is_rod | (x_e > 0.795)]
+    rod_bit = is_rod & (x_s > 0.395) & (x_s < 0.42)  # both explain it, within 2 tau of the moved stretch
+    plate_bit = ~is_rod & (x_s < 0.605)  # both explain it, at least 0.04 from the rod
+    for max_moved, rod_bit_decided in ((1.0, True), (ProposalVoteConfig().max_moved, False)):
+        props = StateProposals(prop_s, prop_e, [(0, 0, 1.0)], ProposalVoteConfig(max_moved=max_moved))
+        out_s, _ = props.decided(ps, ns, qe, ne, fits_s, fits_e, motions, TAU)
+        assert (out_s[plate_bit] == 0).all()
+        assert (out_s[rod_bit] == 0).all() if rod_bit_decided else (out_s[rod_bit] == -1).all()
+        assert (out_s[is_rod & ~rod_bit] == -1).all()  # one motion explains them, or no proposal holds them
