@@ -55,7 +55,8 @@ class ProposalVoteConfig:
     # either proposal's points only parts' motions explain (asym_desk with depth noise at 32 x 256: 0.19 and
     # 0.18 in its straddling pair; 0.000-0.031 in the other base pairs of ten captures probed, where the
     # decisions near such points were right (45940 with noise: 27,137 within 2 tau, all right) but on three
-    # pairs of under 2,200 points; above it 101085's 0.085 with noise and 0.19 / 0.14 and 0.02 / 0.16 clean) ...
+    # pairs whose errors lay at every distance from them; above it 101085's 0.085 with noise, 0.19 / 0.14 and
+    # 0.02 / 0.16 clean) ...
     max_moved: float = 0.05
     # ... and it decides no point nearer than this many fit distances (tau) to such a moved point of its
     # proposal: in asym_desk's pair 0.19 of the decisions within 1 tau were right, 0.69 within 1-2, 0.99 at
