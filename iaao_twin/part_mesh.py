@@ -296,24 +296,30 @@ def _label_votes(points: np.ndarray, images: dict, labels: dict, part: int, T_pa
     of the view's counts as seen. images : {"start", "end"}: gaussians.StateImages; labels : {"start",
     "end"}: per view (H, W) int part per pixel, -1 none; a state without labels is left out."""
     from .joints import transform_points
-    from .moving_parts import pixels
 
     out = {}
     for name, P in (("start", points), ("end", transform_points(T_part, points))):
-        obs, views = images[name], labels.get(name)
-        if views is None:
-            continue
-        own, base = np.zeros(len(P), int), np.zeros(len(P), int)
-        for v, lab in enumerate(views):
-            if lab is None:
-                continue
-            r, c, z, ok = pixels(P, obs, v)
-            d = obs.depth_m[v, r, c]
-            seen = ok & (d > 0) & (np.abs(d - z) <= margin)
-            own += seen & (lab[r, c] == part)
-            base += seen & (lab[r, c] == 0)
-        out[name] = (own, base)
+        if labels.get(name) is not None:
+            out[name] = seen_labelled(P, images[name], labels[name], part, margin)
     return out
+
+
+def seen_labelled(points: np.ndarray, obs, labels: list, part: int, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """(own (n,), base (n,)): how many views of one state saw the points (n, 3) (that state's world) as
+    surface labelled with the part, and as surface labelled base (0); depth within margin counts as seen.
+    obs : gaussians.StateImages; labels : per view (H, W) int part per pixel, -1 none (None skips a view)."""
+    from .moving_parts import pixels
+
+    own, base = np.zeros(len(points), int), np.zeros(len(points), int)
+    for v, lab in enumerate(labels):
+        if lab is None:
+            continue
+        r, c, z, ok = pixels(points, obs, v)
+        d = obs.depth_m[v, r, c]
+        seen = ok & (d > 0) & (np.abs(d - z) <= margin)
+        own += seen & (lab[r, c] == part)
+        base += seen & (lab[r, c] == 0)
+    return own, base
 
 
 def _claimed(votes: dict) -> np.ndarray:

@@ -9,7 +9,10 @@ A prismatic part's hidden surface can only run on along its slide. The part's su
 voxel grid across the slide; in each cell its rearmost sample is where that line of surface was last seen.
 A cell is continued when that end is a wall along the slide that vanished behind the base: of the views
 of the more open state that saw the end, more saw the place just behind it covered by base pixels than by
-the part's own (behind a drawer's back, seen from above, the part covers itself). From each such end a
+the part's own (behind a drawer's back, seen from above, the part covers itself), and the end is the part's
+own: no state's views saw it as the base's more than as the part's, each looking where the part had it
+there (`_claimed_ends`; 101085 misaligned: its blade's mesh held the handle's surface around the mouth,
+and walls continued from it followed the handle's cross-section, CD-m 1.79 with them, 0.58 without). From each such end a
 column is marched backwards, a voxel at a time, and stops where
 - a view of either state saw through the place (the column placed as the part was in that state);
 - a base surface across the slide lies there with the part at its most closed (as seen, or fully closed
@@ -154,6 +157,7 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     margin = cfg.margin_voxels * voxel
     along = np.abs(mesh.face_normals[face[first]] @ out) < cfg.stop_cos  # walls run along the slide
     cut = along & _vanished(X[first], X[first] - cfg.behind_voxels * voxel * out, part, opened, margin)
+    cut &= ~_claimed_ends(X[first], part, views, margin)
     cell, s_end = cell[cut], s_end[cut]
     if len(cell) < 4:
         return None
@@ -498,3 +502,19 @@ def _closing_travel(s_closed: np.ndarray, along: np.ndarray, uv: np.ndarray, B: 
     if not ends:
         return 0.0
     return max(0.0, s_rear - float(min(ends)))
+
+
+def _claimed_ends(ends: np.ndarray, part: int, views: list[StateView], margin: float) -> np.ndarray:
+    """(n,) bool: surface ends (n, 3) (start world, the part at its start) that more views of some state saw
+    as base surface than as the part's own, each state looking where the part had them there (part_mesh's
+    claimed test): body surface that the part's mesh holds, whose walls would run along the body. 101085
+    misaligned: its blade's mesh held the handle's surface around the mouth, and walls continued from there
+    followed the handle's cross-section (8,236 faces, median 6 mm from the body, 68 mm from the blade)."""
+    from .part_mesh import seen_labelled
+
+    out = np.zeros(len(ends), bool)
+    for view in views:
+        own, base = seen_labelled(transform_points(view.T_obs_from_start, ends), view.images, view.labels, part,
+                                  margin)
+        out |= base > own
+    return out

@@ -181,11 +181,13 @@ def test_a_lid_inside_its_pots_rim_gets_no_walls_with_gravity(tmp_path):
     # skirt's seen ends (its lower 2 cm stay behind the pot's walls) vanish like a drawer's, and nothing
     # seen stops its columns before the pot's bottom; gravity says the lid rests on the pot (100015 with
     # depth noise)
+    # (the skirt 3 cm inside the pot's walls: at 1 cm the claimed test, _claimed_ends, takes its ends, and no
+    # walls start with or without gravity)
     lid = [box_between((-0.16, -0.16, 0.2), (0.16, 0.16, 0.215)),
-           box_between((-0.135, -0.135, 0.12), (-0.125, 0.135, 0.2)),
-           box_between((0.125, -0.135, 0.12), (0.135, 0.135, 0.2)),
-           box_between((-0.135, -0.135, 0.12), (0.135, -0.125, 0.2)),
-           box_between((-0.135, 0.125, 0.12), (0.135, 0.135, 0.2))]
+           box_between((-0.115, -0.115, 0.12), (-0.105, 0.115, 0.2)),
+           box_between((0.105, -0.115, 0.12), (0.115, 0.115, 0.2)),
+           box_between((-0.115, -0.115, 0.12), (0.115, -0.105, 0.2)),
+           box_between((-0.115, 0.105, 0.12), (0.115, 0.115, 0.2))]
     seen, bp, bn, views = _lid_lifted(tmp_path, _pot(), lid, 0.06)
     free = slide_walls(seen, 1, np.array([0, 0, 1.0]), bp, bn, views, VOXEL)
     # without gravity the walls run down to the pot's bottom (0.11 below the skirt's seen end; its own end
@@ -302,3 +304,27 @@ def test_a_drawer_never_seen_closed_stops_where_the_body_holds_it_closed(tmp_pat
                           config=SlideWallsConfig(min_rim_points=10**9))
     assert as_seen is not None and as_seen.travel == 0.0 and as_seen.closed_offset == 0.0
     assert as_seen.mesh.vertices[:, 0].min() < -0.17
+
+
+def test_walls_are_not_continued_from_body_surface_that_the_parts_mesh_holds(tmp_path):
+    # the front stretch of the body's side panels (x > 0.1) labelled with the drawer at the start, the base
+    # at the end: the drawer's TSDF mesh holds it, its ends vanish behind the body's pixels, and walls continued
+    # from them would run along the body's sides; the end state's views see them as the base's where the
+    # drawer's motion took them, so they are the body's and start nothing
+    body, drawer = _cabinet()
+    rest = body[2:]
+    sides = [box_between((-0.2, -0.2, 0), (0.1, -0.19, 0.3)), box_between((-0.2, 0.19, 0), (0.1, 0.2, 0.3))]
+    fronts = [box_between((0.1, -0.2, 0), (0.2, -0.19, 0.3)), box_between((0.1, 0.19, 0), (0.2, 0.2, 0.3))]
+    start = _views([rest + sides, drawer + fronts], [(0, 0, 0), (0, 0, 0)])
+    end = _views([body, drawer], [(0, 0, 0), (0.08, 0, 0)])
+    seen = _seen_mesh(tmp_path, start, end, _translation(-0.08))
+    assert seen.vertices[:, 1].max() > 0.19  # the mesh holds the body's sides
+    bp, bf = _samples(body)
+    bn = trimesh.util.concatenate(body).face_normals[bf]
+    views = [StateView(*start[:2], np.eye(4), 0.0), StateView(*end[:2], _translation(0.08), 0.08)]
+    sw = slide_walls(seen, 1, np.array([1.0, 0, 0]), bp, bn, views, VOXEL)
+    # the drawer's own walls are still continued to its back (x = -0.1) ...
+    assert sw is not None and sw.mesh.vertices[:, 0].min() < -0.08
+    # ... and none from the outside of the body's sides (y = +-0.2: the voxel walls continued from there
+    # reached |y| = 0.205 when every vanished end was continued)
+    assert np.abs(sw.mesh.vertices[:, 1]).max() < 0.2
