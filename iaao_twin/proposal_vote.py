@@ -130,11 +130,15 @@ def pair_labels(prop_s: np.ndarray, prop_e: np.ndarray, pairs: list[tuple[int, i
     return out_s, out_e
 
 
-def moved_share(prop: np.ndarray, fits: np.ndarray, k: int) -> np.ndarray:
-    """(k,) the share of each proposal's points that only parts' motions explain (fits (n, L) bool, column 0
-    the base's; prop (n,) ids, -1 = none)."""
+def only_parts(fits: np.ndarray) -> np.ndarray:
+    """(n,) bool: the points that only parts' motions explain (fits (n, L) bool, column 0 the base's)."""
+    return fits[:, 1:].any(1) & ~fits[:, 0]
+
+
+def moved_share(prop: np.ndarray, moved: np.ndarray, k: int) -> np.ndarray:
+    """(k,) the share of each proposal's points that are moved (n,) bool (only_parts); prop (n,) ids, -1 =
+    none."""
     ok = prop >= 0
-    moved = fits[:, 1:].any(1) & ~fits[:, 0]
     size = np.bincount(prop[ok], minlength=k)[:k]
     return np.bincount(prop[ok], weights=moved[ok], minlength=k)[:k] / np.maximum(size, 1)
 
@@ -151,13 +155,11 @@ def straddling(lab_s: np.ndarray, lab_e: np.ndarray, pairs: list[tuple[int, int,
     return out_s, out_e
 
 
-def near_moved(prop: np.ndarray, points: np.ndarray, fits: np.ndarray, which: np.ndarray,
+def near_moved(prop: np.ndarray, points: np.ndarray, moved: np.ndarray, which: np.ndarray,
                radius: float) -> np.ndarray:
-    """(n,) bool: the points of the proposals marked in which (k,) bool that lie within radius of a point of
-    the same proposal that only parts' motions explain. prop (n,) ids (-1 = none), points (n, 3), fits (n, L)
-    bool, column 0 the base's."""
+    """(n,) bool: the points of the proposals marked in which (k,) bool that lie within radius of a moved
+    point (moved (n,) bool, only_parts) of the same proposal. prop (n,) ids (-1 = none), points (n, 3)."""
     out = np.zeros(len(prop), bool)
-    moved = fits[:, 1:].any(1) & ~fits[:, 0]
     for pid in np.flatnonzero(which):
         member = prop == pid
         src = member & moved
@@ -202,12 +204,13 @@ class StateProposals:
         and (m, L)."""
         lab_s, lab_e = pair_labels(self.start, self.end, self.pairs, ps, ns, qe, ne, motions, tau, self.config,
                                    self.seed)
-        str_s, str_e = straddling(lab_s, lab_e, self.pairs, moved_share(self.start, fits_s, len(lab_s)),
-                                  moved_share(self.end, fits_e, len(lab_e)), self.config.max_moved)
+        moved_s, moved_e = only_parts(fits_s), only_parts(fits_e)
+        str_s, str_e = straddling(lab_s, lab_e, self.pairs, moved_share(self.start, moved_s, len(lab_s)),
+                                  moved_share(self.end, moved_e, len(lab_e)), self.config.max_moved)
         r = self.config.keep_off * tau
         out = decide(self.start, lab_s, fits_s), decide(self.end, lab_e, fits_e)
-        out[0][near_moved(self.start, ps, fits_s, str_s, r)] = -1
-        out[1][near_moved(self.end, qe, fits_e, str_e, r)] = -1
+        out[0][near_moved(self.start, ps, moved_s, str_s, r)] = -1
+        out[1][near_moved(self.end, qe, moved_e, str_e, r)] = -1
         self.n_decided = tuple(int((d >= 0).sum()) for d in out)
         return out
 

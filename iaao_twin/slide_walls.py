@@ -12,8 +12,8 @@ of the more open state that saw the end, more saw the place just behind it cover
 the part's own (behind a drawer's back, seen from above, the part covers itself), and the end is the part's
 own: no state's views saw it as the base's more than as the part's, each looking where the part had it
 there (`_claimed_ends`; 101085 misaligned: its blade's mesh held the handle's surface around the mouth,
-and walls continued from it followed the handle's cross-section, CD-m 1.79 with them, 0.58 without). From each such end a
-column is marched backwards, a voxel at a time, and stops where
+and walls continued from it followed the handle's cross-section, CD-m 1.79 with them, 0.58 without). From
+each such end a column is marched backwards, a voxel at a time, and stops where
 - a view of either state saw through the place (the column placed as the part was in that state);
 - a base surface across the slide lies there with the part at its most closed (as seen, or fully closed
   where nothing seen ends it: see below): it cannot pass through the body (the inside of the body's back
@@ -157,7 +157,8 @@ def slide_walls(mesh, part: int, direction: np.ndarray, base_points: np.ndarray,
     margin = cfg.margin_voxels * voxel
     along = np.abs(mesh.face_normals[face[first]] @ out) < cfg.stop_cos  # walls run along the slide
     cut = along & _vanished(X[first], X[first] - cfg.behind_voxels * voxel * out, part, opened, margin)
-    cut &= ~_claimed_ends(X[first], part, views, margin)
+    if cut.any():
+        cut[cut] = ~_claimed_ends(X[first[cut]], part, views, margin)
     cell, s_end = cell[cut], s_end[cut]
     if len(cell) < 4:
         return None
@@ -510,11 +511,7 @@ def _claimed_ends(ends: np.ndarray, part: int, views: list[StateView], margin: f
     claimed test): body surface that the part's mesh holds, whose walls would run along the body. 101085
     misaligned: its blade's mesh held the handle's surface around the mouth, and walls continued from there
     followed the handle's cross-section (8,236 faces, median 6 mm from the body, 68 mm from the blade)."""
-    from .part_mesh import seen_labelled
+    from .part_mesh import _claimed, seen_labelled
 
-    out = np.zeros(len(ends), bool)
-    for view in views:
-        own, base = seen_labelled(transform_points(view.T_obs_from_start, ends), view.images, view.labels, part,
-                                  margin)
-        out |= base > own
-    return out
+    return _claimed({i: seen_labelled(transform_points(v.T_obs_from_start, ends), v.images, v.labels, part, margin)
+                     for i, v in enumerate(views)})
