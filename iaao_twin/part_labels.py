@@ -4,9 +4,14 @@ A point that exactly one motion explains (it lands on the other state's surface,
 that motion) takes that label. A moving part's fit must be mutual: where the point it lands on is
 explained by one other motion alone, it is a coincidence and does not count (a drawer's side wall, seen
 only when open, landed on the body's slot face under another drawer's slide: a stripe of that drawer's
-label across the wall cut its mesh in two, and the rear piece was dropped). The others (explained by
-several motions, e.g. a wall a drawer slides along, or by none, e.g. a drawer's inside seen only when it
-is open) take the label of the nearest explained point along the observed surface, among the labels
+label across the wall cut its mesh in two, and the rear piece was dropped). Where the base alone seems to
+explain a point on a surface along a part's slide (which the slide maps onto itself), but the point lands
+on one the slide explains too and the slide puts it where the other state saw no free space, the slide
+explains it as well (`_slid_along`): a drawer's side wall slides along itself, and the body hides where its
+slid place would be seen. The spread below decides those points first; then they count as explained by the
+motion they took, and the rest are spread again (`_spread_slid`). The others (explained by several
+motions, e.g. a wall a drawer slides along, or by none, e.g. a drawer's inside seen only when it is open)
+take the label of the nearest explained point along the observed surface, among the labels
 still allowed for them:
 
 - the surface graph joins Gaussians whose pixels are neighbours in some view with no depth jump between
@@ -123,33 +128,66 @@ def assign_labels(ps: np.ndarray, ns: np.ndarray, qe: np.ndarray, ne: np.ndarray
     fits_e = _fits(qe, ne, tree_s, ns, inv, tau)
     fits_s, fits_e = _mutual(ps, fits_s, tree_e, fits_e, motions), _mutual(qe, fits_e, tree_s, fits_s, inv)
     possible_s = possible_e = None
+    slid_s, slid_e = fits_s, fits_e
     if visibility is not None:
         obs_s, obs_e, T_es, margin = visibility
-        possible_s = _possible(ps, fits_s, [T_es @ T for T in motions], obs_e, margin)
-        possible_e = _possible(qe, fits_e, inv, obs_s, margin)
-    decided = (None, None) if proposals is None else proposals.decided(ps, ns, qe, ne, fits_s, fits_e, motions, tau)
+        slid_s, slid_e = (_slid_along(ps, ns, fits_s, tree_e, fits_e, motions, T_es, obs_e, margin),
+                          _slid_along(qe, ne, fits_e, tree_s, fits_s, inv, np.eye(4), obs_s, margin))
+        possible_s = _possible(ps, slid_s, [T_es @ T for T in motions], obs_e, margin)
+        possible_e = _possible(qe, slid_e, inv, obs_s, margin)
+    decided = (None, None) if proposals is None else proposals.decided(ps, ns, qe, ne, slid_s, slid_e, motions, tau)
     out = []
-    for i, (P, N, fits, possible) in enumerate(((ps, ns, fits_s, possible_s), (qe, ne, fits_e, possible_e))):
+    for i, (P, N, fits, slid, possible) in enumerate(((ps, ns, fits_s, slid_s, possible_s),
+                                                     (qe, ne, fits_e, slid_e, possible_e))):
         g = None if graphs is None else graphs[i]
-        allowed = np.where(fits.any(1, keepdims=True), fits, True if possible is None else possible)
-        lab = np.where(fits.sum(1) == 1, np.argmax(fits, 1), -1)
-        if decided[i] is not None:
-            lab = np.where(decided[i] >= 0, decided[i], lab)
-        if g is not None:
-            if colors is not None:
-                g = _cut_colour_edges(g, colors[i], fits.sum(1) > 1, delta_e)
-            # per label, the graph over the points allowed that label (an explained point is allowed its
-            # own): its components prune the sources, its paths carry them
-            within = [_restrict(g, allowed[:, label]) for label in range(allowed.shape[1])]
-            sources = _prune(within, _erode(g, lab))
-            reached = _patch_vote(g, N, np.where(lab >= 0, sources, _propagate(within, sources, allowed)),
-                                  ~fits.any(1), allowed)
-            lab = np.where(lab >= 0, lab, _vote(P, reached, allowed, k, fill_base=possible is None, fill=lab < 0,
-                                                graph=g))
-        else:
-            lab = _vote(P, lab, allowed, k, fill_base=possible is None)
-        out.append(lab)
+        c = None if colors is None else colors[i]
+        out.append(_spread_slid(P, N, fits, slid, possible, decided[i], g, c, k, delta_e))
     return out[0], out[1]
+
+
+def _spread_slid(P: np.ndarray, N: np.ndarray, fits: np.ndarray, slid: np.ndarray, possible: np.ndarray | None,
+                 decided: np.ndarray | None, g: csr_matrix | None, colors: np.ndarray | None, k: int,
+                 delta_e: float) -> np.ndarray:
+    """(n,) labels by `_spread` from the fits `slid` (n, L): `fits` with the slides' added where they map a
+    surface onto itself (`_slid_along`). Those points, decided by the spread, then count as explained by the
+    motion they took, and the others are spread again: the base's along a drawer's slide still hold a door's
+    label off the body by its hinge (45940 with depth noise: without the second spread 589 body points went
+    to a door, its pivot 1.3 cm off). What the slides took the first time stays theirs: the points given the
+    base by mistake, made its sources, would take a drawer's back (20411 with depth noise, CD-m 0.97 -> 1.81).
+    """
+    lab = _spread(P, N, slid, possible, decided, g, colors, k, delta_e)
+    again = (slid != fits).any(1) & (lab >= 0)
+    if not again.any():
+        return lab
+    slides = np.flatnonzero((slid != fits).any(0))
+    first, slid = lab, slid.copy()
+    slid[again] = False
+    slid[again, lab[again]] = True
+    lab = _spread(P, N, slid, possible, decided, g, colors, k, delta_e)
+    return np.where(np.isin(first, slides), first, lab)
+
+
+def _spread(P: np.ndarray, N: np.ndarray, fits: np.ndarray, possible: np.ndarray | None, decided: np.ndarray | None,
+            g: csr_matrix | None, colors: np.ndarray | None, k: int, delta_e: float) -> np.ndarray:
+    """(n,) labels of one state's points P, normals N (n, 3) from their fits (n, L) (see assign_labels):
+    one motion's points take it, the proposals' decided (n,) (>= 0) theirs, the rest spread over the graph g
+    (or the k nearest without it) among their allowed labels; possible (n, L) the labels allowed the points
+    no motion explains (None: all)."""
+    allowed = np.where(fits.any(1, keepdims=True), fits, True if possible is None else possible)
+    lab = np.where(fits.sum(1) == 1, np.argmax(fits, 1), -1)
+    if decided is not None:
+        lab = np.where(decided >= 0, decided, lab)
+    if g is None:
+        return _vote(P, lab, allowed, k, fill_base=possible is None)
+    if colors is not None:
+        g = _cut_colour_edges(g, colors, fits.sum(1) > 1, delta_e)
+    # per label, the graph over the points allowed that label (an explained point is allowed its own): its
+    # components prune the sources, its paths carry them
+    within = [_restrict(g, allowed[:, label]) for label in range(allowed.shape[1])]
+    sources = _prune(within, _erode(g, lab))
+    reached = _patch_vote(g, N, np.where(lab >= 0, sources, _propagate(within, sources, allowed)), ~fits.any(1),
+                          allowed)
+    return np.where(lab >= 0, lab, _vote(P, reached, allowed, k, fill_base=possible is None, fill=lab < 0, graph=g))
 
 
 def _fits(P: np.ndarray, Pn: np.ndarray, tree_other: cKDTree, Qn: np.ndarray, to_other: list[np.ndarray],
@@ -176,6 +214,42 @@ def _mutual(P: np.ndarray, fits: np.ndarray, tree_other: cKDTree, fits_other: np
         _, j = neighbours.query(tree_other, transform_points(to_other[label], P[idx]))
         other = fits_other[j]
         out[idx[~other[:, label] & (other.sum(1) == 1)], label] = False
+    return out
+
+
+def _slid_along(P: np.ndarray, Pn: np.ndarray, fits: np.ndarray, tree_other: cKDTree, fits_other: np.ndarray,
+                to_other: list[np.ndarray], T_obs: np.ndarray, other_obs: StateImages, margin: float,
+                max_turn_deg: float = 1.0, max_cos: float = 0.3) -> np.ndarray:
+    """(n, L) bool: fits, with a sliding part's added to the points the base alone explains where nothing
+    tells the two apart. The part's motion is a slide (it turns by under max_turn_deg) and the point's
+    surface runs along it (|normal . slide| <= max_cos), so the slide maps that surface onto itself; the
+    point lands under the base's motion on a point (the other state's nearest, in the tree) that the slide
+    explains too; and the slide puts it where the other state saw no free space. Seen where the base's
+    motion puts it and unseen where the slide does, it could be either: an open drawer's side wall, landing
+    on its own closed wall in the other state, whose continuation the body hides (20411 with depth noise:
+    2,950 such start points, 2,406 of them the drawer's, most of its rear half labelled base), as much as
+    the body's wall it runs along. Such points are left to the spreading below. Turns are left out: the
+    surfaces a turn maps onto themselves are round about its axis, and what it maps onto others by chance
+    (45940's body panels at a door's hinge, its front onto its side) moved a door's pivot by 2 cm.
+    P, Pn (n, 3) points and unit normals in the start world; to_other[l] maps them into the start world of
+    the tree under motion l; T_obs maps the start world into the world of other_obs (the other state's
+    images)."""
+    out = fits.copy()
+    for label in range(1, fits.shape[1]):
+        T = to_other[label]
+        turn = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
+        if turn > max_turn_deg or np.linalg.norm(T[:3, 3]) == 0:
+            continue
+        slide = T[:3, 3] / np.linalg.norm(T[:3, 3])
+        idx = np.flatnonzero(fits[:, 0] & ~fits[:, label] & (np.abs(Pn @ slide) <= max_cos))
+        if len(idx) == 0:
+            continue
+        _, j = neighbours.query(tree_other, transform_points(to_other[0], P[idx]))
+        idx = idx[fits_other[j, label]]
+        if len(idx) == 0:
+            continue
+        free, occ = visibility_votes(transform_points(T_obs @ T, P[idx]), other_obs, margin)
+        out[idx[~((free >= 2) & (free > occ))], label] = True
     return out
 
 

@@ -249,3 +249,99 @@ def test_a_fit_whose_landing_point_another_motion_alone_explains_is_a_coincidenc
     out = part_labels._mutual(wall, fits_end, cKDTree(start), fits_start, [np.eye(4), np.eye(4),
                                                                          np.linalg.inv(slide)])
     assert not out[:3, 2].any() and out[3:, 2].all()
+
+
+def _slide_scene(behind_end: float):
+    """A drawer's side wall (z=0, normal up, y in [0, 0.1]) slid 0.2 along x between the states, seen by
+    two cameras 1 m above it. At the start (open) the wall spans x in [0, 0.5]; at the end the cameras
+    see it only over x in [0.2, 0.4]. Beyond x = 0.4 the end views show depth `behind_end` (0.5: a body
+    panel above the wall hides it; 2.0: they saw through the place). A static body plate at x in
+    [-0.6, -0.3] is seen in both states. Returns (end images, start points, end points, slide (4, 4))."""
+    K = np.array([[50.0, 0, 32], [0, 50.0, 32], [0, 0, 1]])
+    cams = np.stack([np.eye(4), np.eye(4)])
+    cams[:, 2, 3] = 1.0
+    cams[1, 1, 3] = 0.02
+    x = (np.arange(64) + 0.5 - 32) / 50.0  # each pixel column's x on the plane z=0
+    depth = np.zeros((2, 64, 64), np.float32)
+    seen = ((x >= 0.2) & (x <= 0.4)) | ((x >= -0.6) & (x <= -0.3))
+    depth[:, :, seen] = 1.0
+    depth[:, :, (x > 0.4) & (x <= 0.7)] = behind_end
+    obs = gs.StateImages(depth_m=depth, mask=depth > 0, rgb=np.zeros((2, 64, 64, 3), np.uint8), K_cv=K,
+                         T_world_cam_gl=cams)
+
+    def plate(x0, x1):
+        g = np.stack(np.meshgrid(np.arange(x0, x1 + 1e-9, 0.01), np.arange(0, 0.1 + 1e-9, 0.01)), -1)
+        return np.c_[g.reshape(-1, 2), np.zeros(g.size // 2)]
+
+    slide = np.eye(4)
+    slide[0, 3] = 0.2
+    ps = np.vstack([plate(-0.6, -0.3), plate(0.0, 0.5)])
+    qe = np.vstack([plate(-0.6, -0.3), plate(0.2, 0.4)])
+    return obs, ps, qe, slide
+
+
+def test_a_wall_sliding_along_itself_is_not_taken_for_the_base_where_its_continuation_is_hidden():
+    # the open wall's points at x in [0.2, 0.4] land on the closed wall under the base's motion (the
+    # identity), and where the slide puts them the end views saw nothing: a body panel hid it. Both
+    # motions explain them, so they follow the wall's front (x < 0.2, the slide alone explains it) and
+    # the whole wall is part 1, as is its rear (x > 0.4), which no motion explains. Where the end views
+    # saw through the slid place, the slide is ruled out there and the points stay the base's
+    for behind, wall_label in ((0.5, 1), (2.0, 0)):
+        obs, ps, qe, slide = _slide_scene(behind)
+        up_s, up_e = np.tile([0.0, 0.0, 1.0], (len(ps), 1)), np.tile([0.0, 0.0, 1.0], (len(qe), 1))
+        lab_s, lab_e = part_labels.assign_labels(ps, up_s, qe, up_e, [np.eye(4), slide], tau=0.004,
+                                                 visibility=(obs, obs, np.eye(4), 0.01))
+        body, wall = ps[:, 0] < -0.25, ps[:, 0] >= 0
+        middle = wall & (ps[:, 0] > 0.21) & (ps[:, 0] < 0.4)
+        assert (lab_s[body] == 0).all()
+        assert (lab_s[wall & (ps[:, 0] < 0.19)] == 1).all()
+        assert (lab_s[middle] == wall_label).all(), (behind, np.unique(lab_s[middle], return_counts=True))
+        assert (lab_e[qe[:, 0] < -0.25] == 0).all()
+
+
+def test_only_a_slide_along_the_points_own_surface_can_explain_them_as_the_base_does():
+    # floor points (z=0, normal up) that the base alone explains and whose landing point the part's motion
+    # explains too, with every place the motions put them unseen by the other state (on or under the
+    # floor). A slide along the floor maps it onto itself: both motions explain them. A slide down into
+    # the floor does not (the floor does not run along it), and a quarter turn about the y axis through the
+    # origin maps the floor onto a wall (x=0) that may lie there by chance (a body's front and side panels
+    # at a door's hinge): neither changes anything
+    obs, floor, _ = _floor_scene()
+    up = np.tile([0.0, 0.0, 1.0], (len(floor), 1))
+    along, down, turn = np.eye(4), np.eye(4), np.eye(4)
+    along[0, 3] = 0.2
+    down[2, 3] = -0.2
+    turn[:3, :3] = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]  # (x, y, 0) -> (0, y, -x)
+    fits = np.zeros((len(floor), 2), bool)
+    fits[:, 0] = True
+    other = np.ones((len(floor), 2), bool)
+    for motion, expect in ((along, True), (down, False), (turn, False)):
+        out = part_labels._slid_along(floor, up, fits, cKDTree(floor), other, [np.eye(4), motion], np.eye(4), obs,
+                                      margin=0.01)
+        assert out[:, 0].all() and (out[:, 1] == expect).all()
+
+
+def test_points_a_slide_maps_onto_themselves_are_decided_first_then_hold_the_rest():
+    # points along a line, one unit apart, with labels 0 (base), 1 (a door) and 2 (a slide), each point
+    # voting the nearest decided one (k=1, no graph). Left: the door's explained points (x 0-4), points no
+    # motion explains (5-14), points the base and the slide both explain because the slide maps their
+    # surface onto itself (15-24), the base's (25-29): the ambiguous ones take the base, and then hold the
+    # unexplained ones nearer them (10-14) for it, which the door took before (a body by a door's hinge).
+    # Right: the slide's explained points (40-44), unexplained ones (45-54), ambiguous ones (55-64), the
+    # base's (65-69): the unexplained ones took the slide first and keep it (a drawer's back)
+    x = np.arange(70.0)
+    P = np.c_[x, np.zeros((70, 2))]
+    fits = np.zeros((70, 3), bool)
+    fits[x <= 4, 1] = True
+    fits[(x >= 15) & (x <= 29), 0] = True
+    fits[(x >= 40) & (x <= 44), 2] = True
+    fits[(x >= 55), 0] = True
+    slid = fits.copy()
+    slid[((x >= 15) & (x <= 24)) | ((x >= 55) & (x <= 64)), 2] = True
+    lab = part_labels._spread_slid(P, np.tile([0.0, 0.0, 1.0], (70, 1)), fits, slid, None, None, None, None, k=1,
+                                   delta_e=20.0)
+    expect = np.select([x <= 9, x <= 29, x < 40, x <= 54], [1, 0, -1, 2], 0)
+    assert lab[x < 30].tolist() == expect[x < 30].tolist()
+    assert lab[x >= 40].tolist() == expect[x >= 40].tolist()
+    once = part_labels._spread(P, None, slid, None, None, None, None, 1, 20.0)
+    assert (once[(x >= 10) & (x <= 14)] == 1).all()  # one spread alone gives them to the door
