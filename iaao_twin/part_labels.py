@@ -54,7 +54,7 @@ from scipy.spatial import cKDTree
 
 from . import neighbours
 from .gaussians import PixelSamples, StateImages
-from .joints import transform_points
+from .joints import rotation_angle_deg, transform_points
 from .moving_parts import visibility_votes
 from .part_motion import matched
 
@@ -152,7 +152,7 @@ def _spread_slid(P: np.ndarray, N: np.ndarray, fits: np.ndarray, slid: np.ndarra
     surface onto itself (`_slid_along`). Those points, decided by the spread, then count as explained by the
     motion they took, and the others are spread again: the base's along a drawer's slide still hold a door's
     label off the body by its hinge (45940 with depth noise: without the second spread 589 body points went
-    to a door, its pivot 1.3 cm off). What the slides took the first time stays theirs: the points given the
+    to a door, its pivot 0.028 units off). What the slides took the first time stays theirs: the points given the
     base by mistake, made its sources, would take a drawer's back (20411 with depth noise, CD-m 0.97 -> 1.81).
     """
     lab = _spread(P, N, slid, possible, decided, g, colors, k, delta_e)
@@ -230,17 +230,17 @@ def _slid_along(P: np.ndarray, Pn: np.ndarray, fits: np.ndarray, tree_other: cKD
     2,950 such start points, 2,406 of them the drawer's, most of its rear half labelled base), as much as
     the body's wall it runs along. Such points are left to the spreading below. Turns are left out: the
     surfaces a turn maps onto themselves are round about its axis, and what it maps onto others by chance
-    (45940's body panels at a door's hinge, its front onto its side) moved a door's pivot by 2 cm.
+    (45940's body panels at a door's hinge, its front onto its side) moved a door's pivot by 0.024 units.
     P, Pn (n, 3) points and unit normals in the start world; to_other[l] maps them into the start world of
     the tree under motion l; T_obs maps the start world into the world of other_obs (the other state's
     images)."""
     out = fits.copy()
     for label in range(1, fits.shape[1]):
         T = to_other[label]
-        turn = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1) / 2, -1, 1)))
-        if turn > max_turn_deg or np.linalg.norm(T[:3, 3]) == 0:
+        length = np.linalg.norm(T[:3, 3])
+        if rotation_angle_deg(T) > max_turn_deg or length == 0:
             continue
-        slide = T[:3, 3] / np.linalg.norm(T[:3, 3])
+        slide = T[:3, 3] / length
         idx = np.flatnonzero(fits[:, 0] & ~fits[:, label] & (np.abs(Pn @ slide) <= max_cos))
         if len(idx) == 0:
             continue
